@@ -1,0 +1,121 @@
+"""The three control laws of the paper for one double-integrator axis, compiled.
+
+Each axis is treated as  x_ddot = a  (the cascade inverts the real dynamics to a), with the error
+e = x_ref - x, its rate e_dot = x_ref_dot - x_dot and a reference acceleration a_ref. Every law
+returns the acceleration command a.
+
+PID (the paper's baseline):
+    a = Kp e + Ki I + Kd e_dot,                        I = int e dt, |I| <= ILIM
+
+SMC (eqs. 44-46 with a fixed switching gain, eqs. 48-59):
+    s = Kp e + Ki I + Kd e_dot                                                    (eq. 44)
+    s_dot = Kp e_dot + Ki I_dot + Kd (a_ref - a) = -eps sw(s) - eta s             (eqs. 45-46)
+    =>  a = a_ref + (Kp e_dot + Ki I_dot + eps sw(s) + eta s) / Kd               (eqs. 50, 53, 56, 59)
+  sw(s) = sgn(s) (PHI = 0) or the boundary layer sat(s / PHI).
+  Anti-windup and the 0 % overshoot question (DESIGN.md): an integrator that runs from the start of
+  a 1.5 m step winds up to ~1 m s, and since int(e) must return to 0 at rest with exact gravity
+  feedforward, that forces an overshoot. We integrate only inside |e| < IBAND (integrator
+  separation) and clamp |I| <= ILIM, and use I_dot = e inside the band, 0 outside, so s_dot in the
+  law matches the surface actually used. The residual overshoot is bounded by the small integral
+  gathered in the band; it is not exactly zero.
+
+MASMC (eqs. 43-47): SMC with eps replaced by the adaptive switching gain K_a. Our reading of eq. 47:
+    K_a_dot = K sgn(|s| - mu)   if K_a > K_m       (grow while off the surface, shrink on it)
+    K_a_dot = K_min              if K_a <= K_m      (pushed back up at the slow rate K_min)
+  with K_m = SMC's fixed gain eps (so MASMC starts at, and never falls below, SMC's gain: the two
+  differ only in adaptation), K_a(0) = K_m, and K_a clamped to [K_m, K_max]. The paper calls K_a
+  the "adaptation rate"; it is the switching gain of eq. 46. Plestan et al. (2010) have
+  K |s| sgn(|s| - mu); the paper drops |s|, and so do we. Discretised with forward Euler at the
+  control rate: K_a[k+1] = clip(K_a[k] + dt K_a_dot[k], K_m, K_max).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from ..params import (
+    LAW_MASMC, LAW_PID, MASMC_K, MASMC_KMAX, MASMC_KMIN, MASMC_MU, PID_ILIM, PID_KD, PID_KI, PID_KP,
+    SMC_EPS, SMC_ETA, SMC_IBAND, SMC_ILIM, SMC_KD, SMC_KI, SMC_KP, SMC_PHI,
+)
+
+# Per-axis controller state layout.
+CS_INT, CS_KA, CS_S, CS_E, CS_EDOT, CS_OUT = range(6)
+CS_BLOCK = 6
+
+
+@njit(cache=True)
+def switching(s: float, phi: float) -> float:
+    """sgn(s), or sat(s/phi) inside a boundary layer of width phi > 0."""
+    if phi > 0.0:
+        v = s / phi
+        return min(1.0, max(-1.0, v))
+    if s > 0.0:
+        return 1.0
+    if s < 0.0:
+        return -1.0
+    return 0.0
+
+
+@njit(cache=True)
+def adapt_gain(k_a: float, s: float, dt: float, rate: float, mu: float, k_m: float, k_min_rate: float,
+               k_max: float) -> float:
+    """One forward-Euler step of eq. 47, bounded to [K_m, K_max]."""
+    if k_a > k_m:
+        d = abs(s) - mu
+        k_dot = rate if d > 0.0 else (-rate if d < 0.0 else 0.0)
+    else:
+        k_dot = k_min_rate
+    k_a = k_a + dt * k_dot
+    return min(max(k_a, k_m), max(k_max, k_m))
+
+
+@njit(cache=True)
+def reset_axis(cs: np.ndarray, base: int, g: np.ndarray, gbase: int) -> None:
+    """Controller state of one axis at rest: no integral, K_a at its threshold K_m."""
+    cs[base + CS_INT] = 0.0
+    cs[base + CS_KA] = g[gbase + SMC_EPS]
+    cs[base + CS_S] = 0.0
+    cs[base + CS_E] = 0.0
+    cs[base + CS_EDOT] = 0.0
+    cs[base + CS_OUT] = 0.0
+
+
+@njit(cache=True)
+def axis_update(law: int, e: float, e_dot: float, a_ref: float, dt: float, g: np.ndarray, gbase: int,
+                cs: np.ndarray, base: int) -> float:
+    """Acceleration command of one axis; updates the axis state cs[base:base+CS_BLOCK]."""
+    integral = cs[base + CS_INT]
+    if law == LAW_PID:
+        a = g[gbase + PID_KP] * e + g[gbase + PID_KI] * integral + g[gbase + PID_KD] * e_dot
+        lim = g[gbase + PID_ILIM]
+        integral = min(max(integral + e * dt, -lim), lim)
+        s = 0.0
+    else:
+        kp = g[gbase + SMC_KP]
+        ki = g[gbase + SMC_KI]
+        kd = g[gbase + SMC_KD]
+        in_band = abs(e) < g[gbase + SMC_IBAND]
+        i_dot = e if in_band else 0.0
+        s = kp * e + ki * integral + kd * e_dot                              # eq. 44
+        if law == LAW_MASMC:
+            k_sw = cs[base + CS_KA]
+            cs[base + CS_KA] = adapt_gain(k_sw, s, dt, g[gbase + MASMC_K], g[gbase + MASMC_MU],
+                                          g[gbase + SMC_EPS], g[gbase + MASMC_KMIN], g[gbase + MASMC_KMAX])
+        else:
+            k_sw = g[gbase + SMC_EPS]
+        sw = switching(s, g[gbase + SMC_PHI])
+        a = a_ref + (kp * e_dot + ki * i_dot + k_sw * sw + g[gbase + SMC_ETA] * s) / kd   # eqs. 45-46
+        lim = g[gbase + SMC_ILIM]
+        integral = min(max(integral + i_dot * dt, -lim), lim)
+    cs[base + CS_INT] = integral
+    cs[base + CS_S] = s
+    cs[base + CS_E] = e
+    cs[base + CS_EDOT] = e_dot
+    cs[base + CS_OUT] = a
+    return a
+
+
+def wrap_pi(angle_rad: float) -> float:
+    return math.atan2(math.sin(angle_rad), math.cos(angle_rad))

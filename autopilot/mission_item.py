@@ -1,0 +1,190 @@
+"""One mission item, as MAVLink MISSION_ITEM / MISSION_ITEM_INT carries it, in the local frame.
+
+Positions are MAV_FRAME_LOCAL_NED relative to the local origin: x north [m], y east [m],
+z down [m] (so 1 m above the origin is z = -1.0). Times are seconds, forces newtons (NED).
+
+Only the commands this vehicle flies are supported; `validate_item` is the one place that
+decides whether an item is acceptable, for mission files and for the MAVLink mission upload
+alike, and its error maps onto the MAV_MISSION_RESULT a vehicle answers with.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+
+# MAV_FRAME
+MAV_FRAME_LOCAL_NED = 1
+MAV_FRAME_MISSION = 2  # "not a position": for items that carry none
+
+# MAV_CMD
+NAV_WAYPOINT = 16  # p1 hold time s, p2 acceptance radius m (0 = default); x, y, z
+NAV_LOITER_TIME = 19  # p1 loiter time s; x, y, z
+NAV_LAND = 21  # x, y (NaN = here); descends to the ground, z ignored
+NAV_TAKEOFF = 22  # z = take-off altitude (<= 0, up is negative); x, y ignored
+USER_1 = 31010  # force disturbance: p1..p3 fx, fy, fz N (NED), p4 duration s (0 = until cleared)
+USER_2 = 31011  # perturbation: p1..p4 scales of mass, inertia, thrust coeff, torque coeff
+
+SUPPORTED_COMMANDS = frozenset({NAV_WAYPOINT, NAV_LOITER_TIME, NAV_LAND, NAV_TAKEOFF, USER_1, USER_2})
+SUPPORTED_FRAMES = frozenset({MAV_FRAME_LOCAL_NED, MAV_FRAME_MISSION})
+# USER_1/USER_2 act on the vehicle's world, not on a place: they may say so with MAV_FRAME_MISSION.
+FRAMES_BY_COMMAND = {
+    NAV_WAYPOINT: frozenset({MAV_FRAME_LOCAL_NED}),
+    NAV_LOITER_TIME: frozenset({MAV_FRAME_LOCAL_NED}),
+    NAV_LAND: frozenset({MAV_FRAME_LOCAL_NED}),
+    NAV_TAKEOFF: frozenset({MAV_FRAME_LOCAL_NED}),
+    USER_1: SUPPORTED_FRAMES,
+    USER_2: SUPPORTED_FRAMES,
+}
+
+# Limits (inclusive), in the units of the field.
+MAX_HOLD_S = 3600.0
+MAX_ACCEPT_RADIUS_M = 100.0
+MAX_FORCE_N = 2.0  # per axis; the vehicle weighs ~0.67 N
+MAX_FORCE_DURATION_S = 600.0
+SCALE_MIN, SCALE_MAX = 0.5, 2.0
+MAX_HORIZONTAL_M = 1000.0
+Z_MIN_M, Z_MAX_M = -100.0, 0.5  # z down: up to 100 m above, 0.5 m below the origin
+
+_PARAM_FIELDS = ("param1", "param2", "param3", "param4", "x", "y", "z")
+REASONS = ("unsupported_command", "unsupported_frame", "invalid_param")
+# MAV_MISSION_RESULT values, so a vehicle can answer MISSION_ACK straight from the error.
+MAV_MISSION_UNSUPPORTED_FRAME = 2
+MAV_MISSION_UNSUPPORTED = 3
+MAV_MISSION_INVALID = 5
+MAV_MISSION_INVALID_PARAM1 = 6  # ... INVALID_PARAM7 = 12
+
+
+@dataclass(frozen=True, eq=False)
+class MissionItem:
+    """MISSION_ITEM(_INT) fields; x, y, z in metres (MAV_FRAME_LOCAL_NED), params in command units.
+
+    Equality treats NaN as equal to NaN: in a mission item NaN means "unset / use current",
+    so two items that both leave a field unset are the same item.
+    """
+
+    seq: int
+    frame: int
+    command: int
+    current: int
+    autocontinue: int
+    param1: float
+    param2: float
+    param3: float
+    param4: float
+    x: float
+    y: float
+    z: float
+    mission_type: int = 0
+
+    def _key(self) -> tuple:
+        values = (getattr(self, f.name) for f in fields(self))
+        return tuple(None if isinstance(v, float) and math.isnan(v) else v for v in values)
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, MissionItem):
+            return NotImplemented
+        return self._key() == other._key()
+
+    def __hash__(self) -> int:
+        return hash(self._key())
+
+
+class MissionItemError(ValueError):
+    """An item the vehicle refuses.
+
+    Attributes: `field` (a MissionItem field name), `reason` (one of REASONS), `param_index`
+    (1..7 = param1..4, x, y, z for 'invalid_param', else None) and `mav_result`
+    (the MAV_MISSION_RESULT code for MISSION_ACK).
+    """
+
+    def __init__(self, field: str, message: str, reason: str = "invalid_param") -> None:
+        if reason not in REASONS:
+            raise ValueError(f"unknown reason {reason!r}")
+        super().__init__(f"{field}: {message}")
+        self.field = field
+        self.message = message
+        self.reason = reason
+        self.param_index = (
+            _PARAM_FIELDS.index(field) + 1 if reason == "invalid_param" and field in _PARAM_FIELDS else None)
+
+    @property
+    def mav_result(self) -> int:
+        if self.reason == "unsupported_command":
+            return MAV_MISSION_UNSUPPORTED
+        if self.reason == "unsupported_frame":
+            return MAV_MISSION_UNSUPPORTED_FRAME
+        if self.param_index is None:
+            return MAV_MISSION_INVALID
+        return MAV_MISSION_INVALID_PARAM1 + self.param_index - 1
+
+
+def _check(item: MissionItem, field: str, lo: float, hi: float, what: str) -> None:
+    """Field must be finite and within [lo, hi]; `what` names it, with its unit, for the message."""
+    v = getattr(item, field)
+    if not math.isfinite(v):
+        raise MissionItemError(field, f"{v} is not a finite number ({what})")
+    if not lo <= v <= hi:
+        raise MissionItemError(field, f"{v:g} outside [{lo:g}, {hi:g}] ({what})")
+
+
+def _check_position(item: MissionItem, axes: str = "xyz") -> None:
+    for axis in axes:
+        if axis == "z":
+            _check(item, "z", Z_MIN_M, Z_MAX_M, "z, m down")
+        else:
+            _check(item, axis, -MAX_HORIZONTAL_M, MAX_HORIZONTAL_M, f"{axis}, m " + ("north" if axis == "x" else "east"))
+
+
+def validate_item(item: MissionItem) -> None:
+    """Raise MissionItemError unless the vehicle can fly `item`; fields a command ignores are not checked."""
+    if item.command not in SUPPORTED_COMMANDS:
+        raise MissionItemError("command", f"command {item.command} is not supported", "unsupported_command")
+    if item.frame not in FRAMES_BY_COMMAND[item.command]:
+        allowed = " or ".join(str(f) for f in sorted(FRAMES_BY_COMMAND[item.command]))
+        raise MissionItemError(
+            "frame", f"frame {item.frame} is not supported for command {item.command} (use {allowed})",
+            "unsupported_frame")
+
+    cmd = item.command
+    if cmd == NAV_WAYPOINT:
+        _check(item, "param1", 0.0, MAX_HOLD_S, "hold time, s")
+        _check(item, "param2", 0.0, MAX_ACCEPT_RADIUS_M, "acceptance radius, m; 0 = default")
+        _check_position(item)
+    elif cmd == NAV_LOITER_TIME:
+        _check(item, "param1", 0.0, MAX_HOLD_S, "loiter time, s")
+        _check_position(item)
+    elif cmd == NAV_TAKEOFF:
+        # z down: a take-off altitude below the origin would be a dive into the ground.
+        _check(item, "z", Z_MIN_M, 0.0, "take-off z, m down: at or above the origin")
+    elif cmd == NAV_LAND:
+        # x, y both NaN = land where the vehicle is; half a position is a mistake, not "here".
+        nan_x, nan_y = math.isnan(item.x), math.isnan(item.y)
+        if nan_x != nan_y:
+            missing = "x" if nan_x else "y"
+            raise MissionItemError(missing, f"{missing} is NaN but the other coordinate is set: give both or neither")
+        if not nan_x:
+            _check_position(item, "xy")
+    elif cmd == USER_1:
+        for f, axis in zip(("param1", "param2", "param3"), "xyz"):
+            _check(item, f, -MAX_FORCE_N, MAX_FORCE_N, f"force f{axis}, N")
+        _check(item, "param4", 0.0, MAX_FORCE_DURATION_S, "duration, s; 0 = until cleared")
+    elif cmd == USER_2:
+        for f, name in zip(("param1", "param2", "param3", "param4"), ("mass", "inertia", "thrust coeff", "torque coeff")):
+            _check(item, f, SCALE_MIN, SCALE_MAX, f"{name} scale")
+
+
+def item_to_local_xyz(item: MissionItem) -> tuple[float, float, float] | None:
+    """Target (x north, y east, z down) in metres, NaN where the vehicle keeps its current value.
+
+    NAV_TAKEOFF gives (nan, nan, z): climb in place. NAV_LAND gives (x, y, nan) or all NaN for
+    "here": the descent, not a z, ends it. USER_1/USER_2 carry no position: None.
+    """
+    nan = math.nan
+    if item.command in (NAV_WAYPOINT, NAV_LOITER_TIME):
+        return (float(item.x), float(item.y), float(item.z))
+    if item.command == NAV_TAKEOFF:
+        return (nan, nan, float(item.z))
+    if item.command == NAV_LAND:
+        return (float(item.x), float(item.y), nan)
+    return None

@@ -1,0 +1,114 @@
+"""In-process runner: the SITL's Vehicle and the autopilot's FlightStack composed without sockets.
+
+Same physics (`sitl.vehicle.Vehicle.step`) and the same flight stack
+(`autopilot.commander.FlightStack.update`) as the two processes, stepped in the same order as the
+lockstep HIL link: the frame for t_k is handed to the autopilot, its world commands (USER_1/2) are
+applied, then the plant integrates [t_k, t_k+1) with the motor commands it returned.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from autopilot import cascade
+from autopilot.commander import FlightStack, State
+from autopilot.control.laws import CS_BLOCK, CS_KA, CS_S
+from autopilot.mission_item import USER_1, USER_2, MissionItem
+from autopilot.params import ParamStore
+from sitl.vehicle import ForceDisturbance, Vehicle
+from sitl.vehicle_params import Perturbation
+
+from .experiments import Experiment, Samples, controller_params
+
+
+@dataclass
+class FlightRecord:
+    """Control-rate record of one flight; time in s after mission start."""
+
+    t_s: np.ndarray
+    state: np.ndarray        # (n, 12): NED pos, NED vel, Euler, body rates
+    reference: np.ndarray    # (n, 4): north, east, altitude, yaw
+    u: np.ndarray            # (n, 4): u1 [N], u2..u4 [N m]
+    motor_cmd: np.ndarray    # (n, 4)
+    att_ref: np.ndarray      # (n, 2): roll, pitch references
+    k_a: np.ndarray          # (n, 6): switching gain per axis (X, Y, Z, ROLL, PITCH, YAW)
+    s: np.ndarray            # (n, 6): sliding surface per axis
+    mission_seq: np.ndarray  # (n,)
+    completed: bool
+
+    def samples(self) -> Samples:
+        st, ref = self.state, self.reference
+        return Samples(self.t_s, st[:, 0], st[:, 1], -st[:, 2], ref[:, 0], ref[:, 1], ref[:, 2])
+
+
+def apply_world_command(vehicle: Vehicle, command: int, params: tuple[float, ...]) -> None:
+    """USER_1 (force) and USER_2 (perturbation), validated before anything is applied."""
+    if command == USER_1:
+        vehicle.set_disturbance(ForceDisturbance.from_command(*params[:4], start_us=vehicle.time_us))
+    elif command == USER_2:
+        vehicle.set_perturbation(Perturbation(*params[:4]))
+    else:
+        raise ValueError(f"not a world command: {command}")
+
+
+def fly(mission: list[MissionItem], params: ParamStore, perturbation: Perturbation = Perturbation(),
+        max_duration_s: float = 200.0, control_dt_us: int = 5000, physics_dt_us: int = 1000) -> FlightRecord:
+    """Arm on the ground, fly the mission to the end (landed and disarmed) or max_duration_s."""
+    if control_dt_us % physics_dt_us:
+        raise ValueError("the control period must be a multiple of the physics step")
+    n_sub = control_dt_us // physics_dt_us
+    vehicle = Vehicle(perturbation=perturbation, physics_dt_us=physics_dt_us)
+    stack = FlightStack(params, control_dt_us)
+    stack.update(0, vehicle.state[:12].copy())
+    stack.set_mission(mission)
+    stack.arm()
+    stack.start_mission()
+    n_max = int(max_duration_s * 1e6 / control_dt_us) + 1
+    t = np.empty(n_max)
+    rec_state = np.empty((n_max, 12))
+    rec_ref = np.empty((n_max, 4))
+    rec_u = np.empty((n_max, 4))
+    rec_cmd = np.empty((n_max, 4))
+    rec_att = np.empty((n_max, 2))
+    rec_ka = np.empty((n_max, 6))
+    rec_s = np.empty((n_max, 6))
+    rec_seq = np.empty(n_max, dtype=np.int32)
+    ka_idx = np.arange(6) * CS_BLOCK + CS_KA
+    s_idx = np.arange(6) * CS_BLOCK + CS_S
+    completed = False
+    n = 0
+    for k in range(n_max):
+        t_us = k * control_dt_us
+        meas = vehicle.state[:12].copy()
+        cmd = stack.update(t_us, meas)
+        if stack.events:
+            for ev in stack.drain_events():
+                if ev.kind == "world":
+                    apply_world_command(vehicle, ev.value.command, ev.value.params)
+        t[k] = t_us * 1e-6
+        rec_state[k] = meas
+        rec_ref[k] = stack.reference
+        rec_u[k] = stack.diag[cascade.D_U1:cascade.D_U4 + 1]
+        rec_cmd[k] = cmd
+        rec_att[k] = stack.diag[cascade.D_PHI_REF:cascade.D_THETA_REF + 1]
+        rec_ka[k] = stack.cs[ka_idx]
+        rec_s[k] = stack.cs[s_idx]
+        rec_seq[k] = stack.mission_executor.current_seq if stack.mission_executor else -1
+        n = k + 1
+        if stack.state == State.DISARMED:
+            completed = stack.mission_executor is not None and stack.mission_executor.finished
+            break
+        vehicle.step(cmd, n_sub)
+    return FlightRecord(t[:n], rec_state[:n], rec_ref[:n], rec_u[:n], rec_cmd[:n], rec_att[:n], rec_ka[:n],
+                        rec_s[:n], rec_seq[:n], completed)
+
+
+def experiment_params(exp: Experiment, controller: str, variant: str) -> ParamStore:
+    params = ParamStore()
+    params.set_many({**exp.params, **exp.variants[variant], **controller_params(controller)})
+    return params
+
+
+def fly_experiment(exp: Experiment, controller: str, variant: str) -> FlightRecord:
+    return fly(exp.mission, experiment_params(exp, controller, variant), exp.perturbation, exp.max_duration_s)

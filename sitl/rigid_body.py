@@ -1,0 +1,187 @@
+"""6-DOF rigid-body dynamics of the Rolling Spider (paper section 2, eqs. 1-31), compiled.
+
+State vector x (float64[16]), NED world frame, body frame x forward, y right, z down:
+
+    x[0:3]   position north, east, down          [m]
+    x[3:6]   velocity north, east, down          [m/s]
+    x[6:9]   Euler angles roll phi, pitch theta, yaw psi (ZYX)   [rad]
+    x[9:12]  body rates p, q, r                  [rad/s]
+    x[12:16] rotor speeds |w_1..w_4|             [rad/s]
+
+Rotor order (DESIGN.md, eqs. 12-14): 1 front-left, 2 front-right, 3 rear-right, 4 rear-left.
+Rotors 1 and 3 spin clockwise seen from above (angular momentum along +z_body, i.e. down), 2 and 4
+counter-clockwise, so the residual rotor speed Omega_r = w1 - w2 + w3 - w4 and the rotor angular
+momentum is h = J_r * Omega_r along +z_body.
+
+Interpretations of the paper (DESIGN.md "Paper fidelity notes"):
+- eq. 1/4-7: m a = m g e_z + R_e (0, 0, -T) + F_ext, with R_e of eq. 2 (body -> NED). Eq. 6 is
+  implemented from column 3 of R_e: cphi sth spsi - sphi cpsi (the OCR's sin(theta)cos(psi) is a typo).
+- eqs. 8, 15-18: I w_dot = -w x (I w) - w x (h e_z) - h_dot e_z + M_B, i.e. the gyroscopic moment
+  is (-J_r Omega_r q, +J_r Omega_r p, 0) as in eqs. 16-17 (eqs. 10, 19-20 flip it). The pitch
+  coupling is p*r (eq. 17's theta_ddot*psi_dot is a typo). h_dot is only non-zero with motor lag.
+- eqs. 12-13: X frame, so the roll/pitch arm is l/sqrt(2), not l.
+- eqs. 19-21 treat Euler-angle accelerations as body-rate derivatives; here the body rates are
+  integrated and the Euler angles follow from the exact kinematics
+  (phi_dot = p + (q sphi + r cphi) tth, theta_dot = q cphi - r sphi, psi_dot = (q sphi + r cphi)/cth).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from .vehicle_params import (
+    MOTOR_CMD_MAX, MOTOR_CMD_MIN, MOTOR_CMD_TO_W2,
+    P_ARM, P_G, P_GROUND, P_IXX, P_IYY, P_IZZ, P_JR, P_KQ, P_KT, P_MASS, P_TAU,
+)
+
+N_STATE = 16
+INV_SQRT2 = 1.0 / math.sqrt(2.0)
+
+
+@njit(cache=True)
+def commanded_rotor_speed(motor_cmd: np.ndarray) -> np.ndarray:
+    """Rotor speed [rad/s] each motor command asks for: 0 (stopped) or w^2 = 13840.8 c, c in 10..500."""
+    w = np.zeros(4)
+    for i in range(4):
+        c = motor_cmd[i]
+        if c > 0.0:
+            c = min(max(c, MOTOR_CMD_MIN), MOTOR_CMD_MAX)
+            w[i] = math.sqrt(MOTOR_CMD_TO_W2 * c)
+    return w
+
+
+@njit(cache=True)
+def derivatives(x: np.ndarray, w_cmd: np.ndarray, prm: np.ndarray, f_ext: np.ndarray) -> np.ndarray:
+    """dx/dt for state x, commanded rotor speeds w_cmd [rad/s], params prm, external force f_ext [N, NED]."""
+    dx = np.zeros(N_STATE)
+    m = prm[P_MASS]
+    ixx = prm[P_IXX]
+    iyy = prm[P_IYY]
+    izz = prm[P_IZZ]
+    kt = prm[P_KT]
+    kq = prm[P_KQ]
+    jr = prm[P_JR]
+    tau = prm[P_TAU]
+
+    w1 = x[12]
+    w2 = x[13]
+    w3 = x[14]
+    w4 = x[15]
+    # Motor lag: first-order approach of the commanded speed; tau = 0 means w = w_cmd (held by caller).
+    if tau > 0.0:
+        for i in range(4):
+            dx[12 + i] = (w_cmd[i] - x[12 + i]) / tau
+    f1 = kt * w1 * w1
+    f2 = kt * w2 * w2
+    f3 = kt * w3 * w3
+    f4 = kt * w4 * w4
+    thrust = f1 + f2 + f3 + f4                                        # eq. 3
+    arm = prm[P_ARM] * INV_SQRT2
+    mx = arm * (f1 - f2 - f3 + f4)                                    # eq. 12 (arm l/sqrt2)
+    my = arm * (f1 + f2 - f3 - f4)                                    # eq. 13
+    mz = kq * (-w1 * w1 + w2 * w2 - w3 * w3 + w4 * w4)                # eq. 14
+    h_rotor = jr * (w1 - w2 + w3 - w4)                                # J_r Omega_r
+    h_rotor_dot = jr * (dx[12] - dx[13] + dx[14] - dx[15])
+
+    phi = x[6]
+    theta = x[7]
+    psi = x[8]
+    p = x[9]
+    q = x[10]
+    r = x[11]
+    sphi = math.sin(phi)
+    cphi = math.cos(phi)
+    sth = math.sin(theta)
+    cth = math.cos(theta)
+    spsi = math.sin(psi)
+    cpsi = math.cos(psi)
+
+    # Translational dynamics, eqs. 5-7 (eq. 6 corrected) plus the external force.
+    dx[0] = x[3]
+    dx[1] = x[4]
+    dx[2] = x[5]
+    dx[3] = (-thrust * (cphi * sth * cpsi + sphi * spsi) + f_ext[0]) / m
+    dx[4] = (-thrust * (cphi * sth * spsi - sphi * cpsi) + f_ext[1]) / m
+    dx[5] = prm[P_G] + (-thrust * cphi * cth + f_ext[2]) / m
+
+    # Euler kinematics (exact, ZYX).
+    dx[6] = p + (q * sphi + r * cphi) * sth / cth
+    dx[7] = q * cphi - r * sphi
+    dx[8] = (q * sphi + r * cphi) / cth
+
+    # Rotational dynamics, eqs. 16-18 with the physical gyroscopic sign.
+    dx[9] = ((iyy - izz) * q * r - q * h_rotor + mx) / ixx
+    dx[10] = ((izz - ixx) * p * r + p * h_rotor + my) / iyy
+    dx[11] = ((ixx - iyy) * p * q - h_rotor_dot + mz) / izz
+    return dx
+
+
+@njit(cache=True)
+def _rk4(x: np.ndarray, w_cmd: np.ndarray, prm: np.ndarray, f_ext: np.ndarray, dt: float) -> np.ndarray:
+    k1 = derivatives(x, w_cmd, prm, f_ext)
+    k2 = derivatives(x + 0.5 * dt * k1, w_cmd, prm, f_ext)
+    k3 = derivatives(x + 0.5 * dt * k2, w_cmd, prm, f_ext)
+    k4 = derivatives(x + dt * k3, w_cmd, prm, f_ext)
+    return x + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+
+
+@njit(cache=True)
+def _ground_contact(x: np.ndarray, prm: np.ndarray) -> None:
+    """Inelastic ground at z = 0: the body never goes below it and gains no energy from it.
+
+    A body at or below the ground that is not moving up is put back on the ground at rest, level,
+    keeping its heading: the ground supplies whatever normal force and friction that takes.
+    """
+    if prm[P_GROUND] > 0.0 and x[2] >= 0.0 and x[5] >= 0.0:
+        x[2] = 0.0
+        x[3] = 0.0
+        x[4] = 0.0
+        x[5] = 0.0
+        x[6] = 0.0
+        x[7] = 0.0
+        x[9] = 0.0
+        x[10] = 0.0
+        x[11] = 0.0
+
+
+@njit(cache=True)
+def integrate(x: np.ndarray, motor_cmd: np.ndarray, prm: np.ndarray, t_us: int, n_steps: int, dt_us: int,
+              force_n: np.ndarray, force_start_us: int, force_end_us: int) -> np.ndarray:
+    """Advance n_steps fixed RK4 steps of dt_us from time t_us with motor commands held.
+
+    The external force force_n [N, NED] acts on steps whose start time lies in
+    [force_start_us, force_end_us). Returns the new state (x is not modified).
+    """
+    dt = dt_us * 1e-6
+    w_cmd = commanded_rotor_speed(motor_cmd)
+    zero = np.zeros(3)
+    y = x.copy()
+    if prm[P_TAU] <= 0.0:
+        y[12:16] = w_cmd
+    for k in range(n_steps):
+        t = t_us + k * dt_us
+        f = force_n if force_start_us <= t < force_end_us else zero
+        y = _rk4(y, w_cmd, prm, f, dt)
+        _ground_contact(y, prm)
+    return y
+
+
+def initial_state(north_m: float = 0.0, east_m: float = 0.0, down_m: float = 0.0, yaw_rad: float = 0.0) -> np.ndarray:
+    """A vehicle at rest at the given NED position and heading, motors stopped."""
+    x = np.zeros(N_STATE)
+    x[0], x[1], x[2], x[8] = north_m, east_m, down_m, yaw_rad
+    return x
+
+
+def rotation_body_to_ned(phi: float, theta: float, psi: float) -> np.ndarray:
+    """R_e of eq. 2 (ZYX Euler), mapping body-frame vectors to NED."""
+    cf, sf = math.cos(phi), math.sin(phi)
+    ct, st = math.cos(theta), math.sin(theta)
+    cp, sp = math.cos(psi), math.sin(psi)
+    return np.array([
+        [ct * cp, cp * st * sf - cf * sp, sf * sp + cf * cp * st],
+        [ct * sp, cf * cp + st * sf * sp, cf * st * sp - cp * sf],
+        [-st, ct * sf, ct * cf],
+    ])

@@ -1,0 +1,90 @@
+"""The simulated vehicle and its world: rigid body, rotors, ground, external force, perturbation.
+
+`Vehicle.step(motor_cmd, n_steps)` is the one entry point both the SITL process and the in-process
+runner use, so the two integrate exactly the same physics.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .rigid_body import initial_state, integrate
+from .vehicle_params import Perturbation, VehicleParams
+
+NEVER_US = np.iinfo(np.int64).max
+
+
+@dataclass(frozen=True)
+class ForceDisturbance:
+    """External force [N, NED] acting from start_us for duration_us (0 = until cleared)."""
+
+    force_n: tuple[float, float, float]
+    start_us: int
+    duration_us: int = 0
+
+    MAX_ABS_N = 2.0          # ~3 vehicle weights: more is a typo, not an experiment
+    MAX_DURATION_S = 600.0
+
+    @classmethod
+    def from_command(cls, fx: float, fy: float, fz: float, duration_s: float, start_us: int) -> "ForceDisturbance":
+        """Validate MAV_CMD_USER_1 params; raises ValueError naming the bad field."""
+        for name, v in (("fx", fx), ("fy", fy), ("fz", fz)):
+            if not math.isfinite(v) or abs(v) > cls.MAX_ABS_N:
+                raise ValueError(f"{name}={v!r} N outside [-{cls.MAX_ABS_N}, {cls.MAX_ABS_N}]")
+        if not math.isfinite(duration_s) or not 0.0 <= duration_s <= cls.MAX_DURATION_S:
+            raise ValueError(f"duration={duration_s!r} s outside [0, {cls.MAX_DURATION_S}]")
+        return cls((float(fx), float(fy), float(fz)), int(start_us), int(round(duration_s * 1e6)))
+
+    @property
+    def end_us(self) -> int:
+        return NEVER_US if self.duration_us == 0 else self.start_us + self.duration_us
+
+
+class Vehicle:
+    """Rolling Spider plant with a fixed physics step.
+
+    Parameters
+    ----------
+    params : nominal vehicle parameters (what the controller is told).
+    perturbation : actual/nominal scales applied to the plant only.
+    physics_dt_us : RK4 step, default 1000 us (1 kHz).
+    """
+
+    def __init__(self, params: VehicleParams | None = None, perturbation: Perturbation | None = None,
+                 physics_dt_us: int = 1000, state: np.ndarray | None = None):
+        self.nominal = params or VehicleParams()
+        self.physics_dt_us = int(physics_dt_us)
+        self.state = initial_state() if state is None else np.array(state, dtype=float)
+        self.time_us = 0
+        self.motor_cmd = np.zeros(4)
+        self.disturbance: ForceDisturbance | None = None
+        self.set_perturbation(perturbation or Perturbation())
+
+    def set_perturbation(self, perturbation: Perturbation) -> None:
+        perturbation.validate()
+        self.perturbation = perturbation
+        self._packed = self.nominal.perturbed(perturbation).packed()
+
+    def set_disturbance(self, disturbance: ForceDisturbance | None) -> None:
+        self.disturbance = disturbance
+
+    def applied_force_n(self) -> np.ndarray:
+        d = self.disturbance
+        if d is not None and d.start_us <= self.time_us < d.end_us:
+            return np.array(d.force_n)
+        return np.zeros(3)
+
+    def step(self, motor_cmd: np.ndarray, n_steps: int) -> np.ndarray:
+        """Hold motor_cmd (0 = stopped, else clipped to 10..500) for n_steps physics steps."""
+        self.motor_cmd = np.asarray(motor_cmd, dtype=float)
+        d = self.disturbance
+        if d is None:
+            force, start, end = np.zeros(3), NEVER_US, NEVER_US
+        else:
+            force, start, end = np.array(d.force_n), d.start_us, d.end_us
+        self.state = integrate(self.state, self.motor_cmd, self._packed, self.time_us, n_steps,
+                               self.physics_dt_us, force, start, end)
+        self.time_us += n_steps * self.physics_dt_us
+        return self.state
