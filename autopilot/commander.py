@@ -140,6 +140,20 @@ class FlightStack:
         self.mission = list(items)
         self.mission_executor = None
 
+    def set_param(self, name: str, value: float) -> float:
+        """Set a parameter in flight; the cascade reads it at the next control step.
+
+        A law switch (POS/ALT/ATT_CTRL) keeps each axis's integral and restarts MASMC's K_a at its
+        threshold K_m, so the new law starts from the same integral state (no reset transient).
+        """
+        value = self.params.set(name, value)
+        if name.endswith("_CTRL"):
+            from .control.laws import CS_BLOCK, CS_KA
+            from .params import AXIS_BLOCK, SMC_EPS
+            for axis in range(cascade.N_AXES):
+                self.cs[axis * CS_BLOCK + CS_KA] = self.params.values[axis * AXIS_BLOCK + SMC_EPS]
+        return value
+
     # ---- the control step -----------------------------------------------------------------------
     def update(self, t_us: int, measurement: np.ndarray) -> np.ndarray:
         """Motor commands (0 stopped, else 10..500) for the measurement at sim time t_us."""

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .rigid_body import initial_state, integrate
+from .rigid_body import commanded_rotor_speed, derivatives, initial_state, integrate
 from .vehicle_params import Perturbation, VehicleParams
 
 NEVER_US = np.iinfo(np.int64).max
@@ -88,3 +88,11 @@ class Vehicle:
                                self.physics_dt_us, force, start, end)
         self.time_us += n_steps * self.physics_dt_us
         return self.state
+
+    def acceleration_ned(self) -> np.ndarray:
+        """NED acceleration [m/s^2] of the current state under the held motor commands and force."""
+        w = commanded_rotor_speed(self.motor_cmd)
+        x = self.state.copy()
+        if self._packed[8] <= 0.0:   # no motor lag: rotor speeds follow the command
+            x[12:16] = w
+        return derivatives(x, w, self._packed, self.applied_force_n())[3:6]

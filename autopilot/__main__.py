@@ -1,0 +1,134 @@
+"""spider-autopilot: the flight stack process (HIL link to the SITL, GCS link to ground stations)."""
+from __future__ import annotations
+
+import argparse
+import math
+import selectors
+import signal
+import sys
+
+from .commander import FlightStack
+from .links.gcs import GcsLink
+from .links.hil import HilClient
+from .mission_item import USER_1, USER_2
+from .params import LAW_NAMES, ParamError, ParamStore
+
+HIL_BASE_PORT = 4560
+
+
+def log(msg: str) -> None:
+    print(f"spider-autopilot: {msg}", file=sys.stderr, flush=True)
+
+
+def validate_world_command(command: int, params) -> None:
+    """The same limits the SITL applies, checked before forwarding: nothing is applied halfway."""
+    if command == USER_1:
+        fx, fy, fz, dur = params[:4]
+        for name, v in (("fx", fx), ("fy", fy), ("fz", fz)):
+            if not math.isfinite(v) or abs(v) > 2.0:
+                raise ValueError(f"{name}={v!r} N outside [-2, 2]")
+        if not math.isfinite(dur) or not 0.0 <= dur <= 600.0:
+            raise ValueError(f"duration={dur!r} s outside [0, 600]")
+    elif command == USER_2:
+        for name, v in zip(("mass", "inertia", "thrust", "torque"), params[:4]):
+            if not math.isfinite(v) or not 0.5 <= v <= 2.0:
+                raise ValueError(f"{name} scale {v!r} outside [0.5, 2.0]")
+
+
+def load_param_file(path: str) -> dict[str, float]:
+    """MAVProxy `param save` format: 'NAME VALUE' per line, '#' comments."""
+    values = {}
+    with open(path) as f:
+        for n, line in enumerate(f, 1):
+            line = line.split("#", 1)[0].strip()
+            if not line:
+                continue
+            parts = line.replace(",", " ").split()
+            if len(parts) < 2:
+                raise ValueError(f"{path}:{n}: expected 'NAME VALUE'")
+            try:
+                values[parts[0]] = float(parts[1])
+            except ValueError:
+                raise ValueError(f"{path}:{n}: value {parts[1]!r} is not a number") from None
+    return values
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="spider-autopilot", description=__doc__)
+    ap.add_argument("--instance", "-i", type=int, default=0, help="instance i: HIL 4560+i, system id 1+i")
+    ap.add_argument("--hil-port", type=int, help="the SITL's HIL port (default 4560+i)")
+    ap.add_argument("--controller", choices=sorted(LAW_NAMES), default="masmc",
+                    help="altitude and attitude law (the x-y loop stays PID unless POS_CTRL is set)")
+    ap.add_argument("--params", help="parameter file (MAVProxy 'param save' format)")
+    ap.add_argument("--control-rate", type=float, default=200.0, help="control rate [Hz] (must match the SITL)")
+    ap.add_argument("--gcs-port", type=int, help="local port of the ground-station link (default 18570+i)")
+    ap.add_argument("--api-port", type=int, help="local port of the API link (default 14580+i)")
+    ap.add_argument("--gcs-remote", type=int, default=14550, help="ground station port (default 14550)")
+    ap.add_argument("--api-remote", type=int, help="API client port (default 14540+i)")
+    ap.add_argument("--zenoh-connect", default=None, help="Zenoh endpoint to publish telemetry to")
+    return ap
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    params = ParamStore()
+    try:
+        if args.params:
+            params.set_many(load_param_file(args.params))
+        law = LAW_NAMES[args.controller]
+        params.set_many({"ALT_CTRL": law, "ATT_CTRL": law})
+    except (OSError, ValueError, ParamError) as exc:
+        log(f"bad parameters: {exc}")
+        return 2
+    control_dt_us = int(round(1e6 / args.control_rate))
+    stack = FlightStack(params, control_dt_us)
+    hil = HilClient(args.hil_port or HIL_BASE_PORT + args.instance, 1 + args.instance, log=log)
+
+    def forward(command, p):
+        validate_world_command(command, p)
+        hil.send_world_command(command, p)
+    try:
+        gcs = GcsLink(stack, args.instance, forward, args.gcs_port, args.api_port, args.gcs_remote, args.api_remote,
+                      log=log)
+    except OSError as exc:
+        log(f"cannot bind the GCS link: {exc}")
+        return 1
+    running = True
+
+    def stop(signum, frame):
+        nonlocal running
+        running = False
+    signal.signal(signal.SIGTERM, stop)
+    signal.signal(signal.SIGINT, stop)
+    sel = selectors.DefaultSelector()
+    sel.register(hil.sock, selectors.EVENT_READ, "hil")
+    for s in gcs.sockets():
+        sel.register(s, selectors.EVENT_READ, "gcs")
+    log(f"system {1 + args.instance}, controller {args.controller}, HIL -> udp {hil.sim_addr[0]}:{hil.sim_addr[1]}")
+    while running:
+        ready = sel.select(timeout=0.1)
+        if not ready:
+            hil.wake()
+            gcs.on_idle()
+            gcs.poll()
+            continue
+        for key, _ in ready:
+            if key.data == "gcs":
+                gcs.poll()
+        for t_us, meas in hil.receive():
+            try:
+                cmd = stack.update(t_us, meas)
+                gcs.poll()                    # commands from the ground act on the next frame
+                gcs.on_sim_step()             # forwards world commands before the actuators
+            except Exception as exc:          # keep flying on the last command and say why
+                log(f"error in the control step at t={t_us * 1e-6:.3f} s: {exc!r}")
+                cmd = stack.motor_cmd
+            hil.send_actuators(t_us, cmd)
+    log(f"exit: {hil.frames} frames, bad HIL frames {hil.bad_frames}, bad GCS frames {gcs.bad_frames}")
+    gcs.close()
+    hil.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,90 @@
+"""The autopilot side of the HIL link (see sitl/hil_server.py for the message contents).
+
+It wakes the simulator with HEARTBEATs, turns each frame (HIL_SENSOR, optional DISTANCE_SENSOR,
+then ODOMETRY, all stamped t_k) into a measurement, and answers it with HIL_ACTUATOR_CONTROLS
+stamped t_k: the answer that drives the lockstep.
+"""
+from __future__ import annotations
+
+import socket
+import time
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink
+
+from ..estimator import GroundTruthEstimator
+
+MOTOR_CMD_FULL = 500.0
+
+
+class HilClient:
+    def __init__(self, sim_port: int, sysid: int, host: str = "127.0.0.1", log=print):
+        self.sim_addr = (host, sim_port)
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind((host, 0))
+        self.sock.setblocking(False)
+        self.mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=mavlink.MAV_COMP_ID_AUTOPILOT1)
+        self.mav.robust_parsing = True
+        self.estimator = GroundTruthEstimator()
+        self.log = log
+        self.last_wake = 0.0
+        self.frames = 0
+        self.bad_frames = 0
+        self.acks: list = []
+        self.sonar_m: float | None = None
+
+    def wake(self) -> None:
+        """HEARTBEAT to the simulator, as PX4 does, until frames flow (at most twice a second)."""
+        now = time.monotonic()
+        if now - self.last_wake >= 0.5:
+            self.last_wake = now
+            hb = self.mav.heartbeat_encode(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, 0, 0, 0)
+            self._sendto(hb.pack(self.mav))
+
+    def _sendto(self, data: bytes) -> None:
+        try:
+            self.sock.sendto(data, self.sim_addr)
+        except OSError:
+            pass      # the simulator is not up yet
+
+    def receive(self) -> list[tuple[int, np.ndarray]]:
+        """Frames that arrived: (t_us, measurement) for each ODOMETRY."""
+        frames = []
+        while True:
+            try:
+                data, addr = self.sock.recvfrom(65536)
+            except (BlockingIOError, socket.timeout):
+                return frames
+            except OSError:
+                return frames
+            try:
+                msgs = self.mav.parse_buffer(data) or []
+            except Exception as exc:
+                self.bad_frames += 1
+                self.log(f"unparsable HIL datagram: {exc}")
+                continue
+            for msg in msgs:
+                kind = msg.get_type()
+                if kind == "ODOMETRY":
+                    frames.append((int(msg.time_usec), self.estimator.on_odometry(msg)))
+                    self.frames += 1
+                elif kind == "DISTANCE_SENSOR":
+                    self.sonar_m = msg.current_distance * 0.01
+                elif kind == "COMMAND_ACK":
+                    self.acks.append(msg)
+                elif kind == "BAD_DATA":
+                    self.bad_frames += 1
+
+    def send_actuators(self, t_us: int, motor_cmd: np.ndarray) -> None:
+        controls = [0.0] * 16
+        for i in range(4):
+            controls[i] = float(motor_cmd[i]) / MOTOR_CMD_FULL
+        armed = mavlink.MAV_MODE_FLAG_SAFETY_ARMED if motor_cmd.any() else 0
+        self._sendto(self.mav.hil_actuator_controls_encode(t_us, controls, armed, 0).pack(self.mav))
+
+    def send_world_command(self, command: int, params: tuple[float, ...]) -> None:
+        p = list(params) + [0.0] * (7 - len(params))
+        self._sendto(self.mav.command_long_encode(1, 0, command, 0, *p[:7]).pack(self.mav))
+
+    def close(self) -> None:
+        self.sock.close()

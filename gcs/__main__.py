@@ -1,0 +1,6 @@
+"""`python -m gcs` is `spider-gcs`."""
+import sys
+
+from .cli import main
+
+sys.exit(main())

@@ -1,0 +1,98 @@
+"""spider-sitl: the Rolling Spider vehicle process (physics, sensors, HIL link)."""
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+
+from .hil_server import HilServer, StallTimeout
+from .rigid_body import initial_state
+from .sensors import SensorNoise, Sensors
+from .vehicle import Vehicle
+from .vehicle_params import Perturbation, VehicleParams
+
+HIL_BASE_PORT = 4560
+
+
+def parse_perturbation(text: str) -> Perturbation:
+    """'thrust=1.3,torque=1.3' -> Perturbation; names mass, inertia, thrust, torque."""
+    values = {}
+    for part in filter(None, text.split(",")):
+        name, sep, value = part.partition("=")
+        if not sep or name not in ("mass", "inertia", "thrust", "torque"):
+            raise argparse.ArgumentTypeError(f"bad perturbation {part!r}: expected NAME=SCALE, NAME in mass, inertia, thrust, torque")
+        try:
+            values[name] = float(value)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"bad perturbation scale {value!r}") from None
+    p = Perturbation(**values)
+    try:
+        p.validate()
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return p
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="spider-sitl", description=__doc__)
+    ap.add_argument("--instance", "-i", type=int, default=0, help="instance number i: HIL port 4560+i")
+    ap.add_argument("--hil-port", type=int, help="override the HIL UDP port")
+    mode = ap.add_mutually_exclusive_group()
+    mode.add_argument("--lockstep", action="store_true", default=True, help="lockstep with the autopilot (default)")
+    mode.add_argument("--realtime", action="store_true", help="wall-clock paced; late actuator messages hold the last command")
+    ap.add_argument("--speed", type=float, default=0.0, help="lockstep pacing: S x real time (0 = as fast as possible)")
+    ap.add_argument("--physics-rate", type=float, default=1000.0, help="physics rate [Hz]")
+    ap.add_argument("--control-rate", type=float, default=200.0, help="sensor frame / control rate [Hz]")
+    ap.add_argument("--stall-warn", type=float, default=1.0, help="warn when a lockstep step waits longer [s wall]")
+    ap.add_argument("--stall-timeout", type=float, default=0.0, help="exit when a lockstep step waits longer [s wall] (0 = never)")
+    ap.add_argument("--perturb", type=parse_perturbation, default=Perturbation(), help="e.g. thrust=1.3,torque=1.3")
+    ap.add_argument("--seed", type=int, default=0, help="sensor noise seed")
+    ap.add_argument("--noise", action="store_true", help="enable the default sensor noise and bias")
+    ap.add_argument("--motor-tau", type=float, default=0.0, help="first-order motor lag [s] (0 = the paper's model)")
+    ap.add_argument("--no-sonar", action="store_true", help="do not send DISTANCE_SENSOR")
+    ap.add_argument("--duration", type=float, default=0.0, help="stop after this much sim time [s] (0 = run until stopped)")
+    ap.add_argument("--zenoh-connect", default=None, help="Zenoh endpoint to publish telemetry to")
+    return ap
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    physics_dt_us = int(round(1e6 / args.physics_rate))
+    control_dt_us = int(round(1e6 / args.control_rate))
+    if control_dt_us % physics_dt_us or args.speed < 0 or args.stall_warn <= 0:
+        print("spider-sitl: the control period must be a multiple of the physics step, --speed >= 0, --stall-warn > 0",
+              file=sys.stderr)
+        return 2
+    noise = SensorNoise(0.005, 0.002, 0.05, 0.02, 0.05, 0.01) if args.noise else SensorNoise()
+    vehicle = Vehicle(VehicleParams(motor_tau_s=args.motor_tau), args.perturb, physics_dt_us, initial_state())
+    port = args.hil_port or HIL_BASE_PORT + args.instance
+    try:
+        server = HilServer(vehicle, Sensors(noise, args.seed), port, control_dt_us, lockstep=not args.realtime,
+                           speed=args.speed, stall_warn_s=args.stall_warn, stall_timeout_s=args.stall_timeout,
+                           sonar=not args.no_sonar, duration_s=args.duration)
+    except OSError as exc:
+        print(f"spider-sitl: cannot bind udp 127.0.0.1:{port}: {exc}", file=sys.stderr)
+        return 1
+
+    def stop(signum, frame):
+        server.running = False
+    signal.signal(signal.SIGTERM, stop)
+    signal.signal(signal.SIGINT, stop)
+    code = 0
+    try:
+        stats = server.run()
+    except StallTimeout as exc:
+        server.log(str(exc))
+        stats, code = server.stats, 3
+    finally:
+        server.close()
+    span = (stats.last_frame_wall or 0) - (stats.first_frame_wall or 0)
+    sim_s = vehicle.time_us * 1e-6
+    rtf = sim_s / span if span > 0 else float("nan")
+    server.log(f"exit: {stats.frames} frames, sim {sim_s:.3f} s in {span:.3f} s wall ({rtf:.1f}x real time), "
+               f"missed {stats.missed}, stalls {stats.stalls}, bad frames {stats.bad_frames}, commands {stats.commands}")
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())

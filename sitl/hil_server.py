@@ -1,0 +1,245 @@
+"""The SITL side of the HIL link (DESIGN.md "Links"): MAVLink 2 over UDP, after PX4's simulator API.
+
+SITL -> autopilot, one datagram per frame at the control rate, stamped with the frame's sim time:
+  HIL_SENSOR      gyro [rad/s] and accelerometer [m/s^2] (FRD), abs_pressure [hPa], pressure_alt [m]
+  DISTANCE_SENSOR sonar [cm] (optional; only when in range 0.44..4 m)
+  ODOMETRY        ground truth: position [m] and velocity [m/s] in LOCAL_NED (frame_id and
+                  child_frame_id both MAV_FRAME_LOCAL_NED, so the velocity is NED), attitude
+                  quaternion (w, x, y, z) body FRD -> NED, body rates [rad/s]
+autopilot -> SITL:
+  HIL_ACTUATOR_CONTROLS  time_usec = the answered frame's time, controls[0..3] in [0, 1] =
+                  motor command / 500 (0 = stopped), rotor order 1 FL, 2 FR, 3 RR, 4 RL
+  COMMAND_LONG    MAV_CMD_USER_1 (force) and MAV_CMD_USER_2 (perturbation), answered with COMMAND_ACK
+
+Lockstep: the frame for t_k is sent, then [t_k, t_k+1) is integrated only after the actuator
+message stamped t_k arrives; a wait longer than stall_warn is reported on stderr, and after
+stall_timeout (if set) the SITL exits with an error. It never substitutes zero motors.
+Real time: frames are paced by the wall clock; an actuator message that is late holds the last
+command and counts as a missed frame.
+"""
+from __future__ import annotations
+
+import math
+import socket
+import sys
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink
+
+from .sensors import Sensors
+from .vehicle import ForceDisturbance, Vehicle
+from .vehicle_params import Perturbation
+
+MAV_CMD_USER_1 = 31010
+MAV_CMD_USER_2 = 31011
+HIL_SENSOR_FIELDS = 0b1_1010_0011_1111   # acc, gyro, abs_pressure, pressure_alt, temperature
+NAN21 = [math.nan] + [0.0] * 20
+
+
+def euler_to_quaternion(phi: float, theta: float, psi: float) -> list[float]:
+    cr, sr = math.cos(phi / 2), math.sin(phi / 2)
+    cp, sp = math.cos(theta / 2), math.sin(theta / 2)
+    cy, sy = math.cos(psi / 2), math.sin(psi / 2)
+    return [cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
+            cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy]
+
+
+class StallTimeout(RuntimeError):
+    pass
+
+
+@dataclass
+class LinkStats:
+    frames: int = 0
+    missed: int = 0
+    stalls: int = 0
+    longest_wait_s: float = 0.0
+    bad_frames: int = 0
+    commands: int = 0
+    first_frame_wall: float | None = None
+    last_frame_wall: float | None = None
+    events: list[str] = field(default_factory=list)
+
+
+class HilServer:
+    def __init__(self, vehicle: Vehicle, sensors: Sensors, port: int, control_dt_us: int = 5000,
+                 lockstep: bool = True, speed: float = 0.0, stall_warn_s: float = 1.0,
+                 stall_timeout_s: float = 0.0, sonar: bool = True, duration_s: float = 0.0,
+                 host: str = "127.0.0.1", log=None):
+        if control_dt_us % vehicle.physics_dt_us:
+            raise ValueError("control period must be a multiple of the physics step")
+        self.vehicle = vehicle
+        self.sensors = sensors
+        self.control_dt_us = control_dt_us
+        self.n_sub = control_dt_us // vehicle.physics_dt_us
+        self.lockstep = lockstep
+        self.speed = speed
+        self.stall_warn_s = stall_warn_s
+        self.stall_timeout_s = stall_timeout_s
+        self.sonar = sonar
+        self.duration_us = int(duration_s * 1e6)
+        self.log = log or (lambda msg: print(f"spider-sitl: {msg}", file=sys.stderr, flush=True))
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind((host, port))
+        self.mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=mavlink.MAV_COMP_ID_SYSTEM_CONTROL)
+        self.mav.robust_parsing = True
+        self.peer: tuple[str, int] | None = None
+        self.stats = LinkStats()
+        self.motor_cmd = np.zeros(4)
+        self._got_actuators_for: int | None = None
+        self.running = True
+        self.on_frame = None          # hook(t_us, vehicle) for telemetry publishers
+
+    # ---- receiving ------------------------------------------------------------------------------
+    def _receive(self, timeout_s: float) -> None:
+        self.sock.settimeout(max(timeout_s, 1e-6))
+        try:
+            data, addr = self.sock.recvfrom(65536)
+        except (socket.timeout, BlockingIOError):
+            return
+        except OSError:
+            return                    # ICMP port unreachable from a peer that went away
+        if self.peer is None:
+            self.peer = addr
+            self.log(f"peer {addr[0]}:{addr[1]} connected")
+        try:
+            msgs = self.mav.parse_buffer(data) or []
+        except Exception as exc:       # a malformed frame must not stop the vehicle
+            self._bad(f"unparsable datagram from {addr}: {exc}")
+            return
+        for msg in msgs:
+            kind = msg.get_type()
+            if kind == "BAD_DATA":
+                self._bad(f"bad MAVLink data from {addr}: {getattr(msg, 'reason', '')}")
+            elif kind == "HIL_ACTUATOR_CONTROLS":
+                self._on_actuators(msg, addr)
+            elif kind == "COMMAND_LONG":
+                self._on_command(msg, addr)
+
+    def _bad(self, text: str) -> None:
+        self.stats.bad_frames += 1
+        if self.stats.bad_frames <= 10 or self.stats.bad_frames % 1000 == 0:
+            self.log(f"{text} (bad frames so far: {self.stats.bad_frames})")
+
+    def _on_actuators(self, msg, addr) -> None:
+        controls = np.array(msg.controls[:4], dtype=float)
+        if not np.all(np.isfinite(controls)) or np.any(controls < 0.0) or np.any(controls > 1.0):
+            self._bad(f"HIL_ACTUATOR_CONTROLS out of [0, 1]: {controls.tolist()} (ignored)")
+            return
+        self.peer = addr
+        self.motor_cmd = controls * 500.0
+        self._got_actuators_for = int(msg.time_usec)
+
+    def _on_command(self, msg, addr) -> None:
+        self.stats.commands += 1
+        result = mavlink.MAV_RESULT_ACCEPTED
+        try:
+            if msg.command == MAV_CMD_USER_1:
+                d = ForceDisturbance.from_command(msg.param1, msg.param2, msg.param3, msg.param4,
+                                                  start_us=self.vehicle.time_us)
+                self.vehicle.set_disturbance(d)
+                self.stats.events.append(f"t={self.vehicle.time_us * 1e-6:.3f}s force {d.force_n} N for {msg.param4} s")
+            elif msg.command == MAV_CMD_USER_2:
+                p = Perturbation(msg.param1, msg.param2, msg.param3, msg.param4)
+                self.vehicle.set_perturbation(p)
+                self.stats.events.append(f"t={self.vehicle.time_us * 1e-6:.3f}s perturbation {p}")
+            else:
+                result = mavlink.MAV_RESULT_UNSUPPORTED
+        except ValueError as exc:
+            self.log(f"command {msg.command} refused: {exc}")
+            result = mavlink.MAV_RESULT_DENIED
+        ack = self.mav.command_ack_encode(msg.command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent())
+        self.sock.sendto(ack.pack(self.mav), addr)
+
+    # ---- sending --------------------------------------------------------------------------------
+    def _frame_bytes(self, t_us: int) -> bytes:
+        v = self.vehicle
+        x = v.state
+        s = self.sensors.sample(x, v.acceleration_ned())
+        mav = self.mav
+        out = mav.hil_sensor_encode(t_us, *s.accel_m_s2, *s.gyro_rad_s, 0.2, 0.0, 0.4, s.pressure_hpa, 0.0,
+                                    s.baro_alt_m, 20.0, HIL_SENSOR_FIELDS).pack(mav)
+        if self.sonar and s.sonar_m is not None:
+            out += mav.distance_sensor_encode(t_us // 1000, 44, 400, int(round(s.sonar_m * 100)),
+                                              mavlink.MAV_DISTANCE_SENSOR_ULTRASOUND, 0,
+                                              mavlink.MAV_SENSOR_ROTATION_PITCH_270, 0).pack(mav)
+        out += mav.odometry_encode(t_us, mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_LOCAL_NED,
+                                   x[0], x[1], x[2], euler_to_quaternion(x[6], x[7], x[8]),
+                                   x[3], x[4], x[5], x[9], x[10], x[11], NAN21, NAN21).pack(mav)
+        return out
+
+    # ---- the loop -------------------------------------------------------------------------------
+    def run(self) -> LinkStats:
+        self.log("waiting for the autopilot's heartbeat on udp "
+                 f"{self.sock.getsockname()[0]}:{self.sock.getsockname()[1]}")
+        while self.running and self.peer is None:
+            self._receive(0.2)
+        wall0 = time.monotonic()
+        while self.running:
+            t_us = self.vehicle.time_us
+            if self.duration_us and t_us >= self.duration_us:
+                break
+            if self.on_frame:
+                self.on_frame(t_us, self.vehicle)
+            try:
+                self.sock.sendto(self._frame_bytes(t_us), self.peer)
+            except OSError:
+                pass
+            now = time.monotonic()
+            if self.stats.first_frame_wall is None:
+                self.stats.first_frame_wall = now
+            self.stats.last_frame_wall = now
+            self.stats.frames += 1
+            if self.lockstep:
+                self._wait_lockstep(t_us)
+                if not self.running:
+                    break
+                if self.speed > 0:
+                    self._sleep_until(wall0 + (t_us + self.control_dt_us) * 1e-6 / self.speed)
+            else:
+                self._wait_realtime(t_us, wall0 + (t_us + self.control_dt_us) * 1e-6)
+            self.vehicle.step(self.motor_cmd, self.n_sub)
+        return self.stats
+
+    def _wait_lockstep(self, t_us: int) -> None:
+        start = time.monotonic()
+        warned_at = 0.0
+        while self.running and self._got_actuators_for != t_us:
+            self._receive(0.05)
+            waited = time.monotonic() - start
+            if waited > self.stall_warn_s and waited - warned_at > self.stall_warn_s:
+                if warned_at == 0.0:
+                    self.stats.stalls += 1
+                warned_at = waited
+                self.log(f"lockstep stall: waiting {waited:.1f} s for the actuator message of "
+                         f"t={t_us * 1e-6:.3f} s (the autopilot is slow or paused)")
+            if self.stall_timeout_s > 0 and waited > self.stall_timeout_s:
+                raise StallTimeout(f"no actuator message for t={t_us * 1e-6:.3f} s after "
+                                   f"{waited:.1f} s (--stall-timeout); giving up")
+        waited = time.monotonic() - start
+        self.stats.longest_wait_s = max(self.stats.longest_wait_s, waited)
+        if warned_at:
+            self.log(f"lockstep resumed after {waited:.1f} s at t={t_us * 1e-6:.3f} s")
+
+    def _wait_realtime(self, t_us: int, deadline: float) -> None:
+        while self._got_actuators_for != t_us:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                self.stats.missed += 1
+                if self.stats.missed in (1, 10, 100) or self.stats.missed % 1000 == 0:
+                    self.log(f"real time: {self.stats.missed} missed frames so far (last command held)")
+                break
+            self._receive(remaining)
+        self._sleep_until(deadline)
+
+    def _sleep_until(self, deadline: float) -> None:
+        while True:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                return
+            self._receive(remaining)   # keep servicing commands while we wait
+
+    def close(self) -> None:
+        self.sock.close()
