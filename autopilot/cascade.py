@@ -14,6 +14,8 @@ Model inversion of each loop's acceleration command a (nominal model from the pa
   K_z_theta read as K_d_theta, the gyroscopic term with the physical sign of eqs. 16-17)
 - yaw   (eq. 31, 56): u4 = Izz a_psi - (Ixx - Iyy) p q
   The paper's form uses body rates as Euler-angle rates (near hover); so do we.
+- Anti-windup: the altitude axis is marked saturated when u1 reaches THR_MAX_N (or 0), the x-y
+  axes when a tilt reference is clipped; the laws then hold their integrators (see laws.py).
 - x-y: with the yaw-rotated acceleration command (a_f forward, a_r right), eqs. 26-27 near hover
   give theta_ref = -atan(a_f / g), phi_ref = atan(a_r cos(theta_ref) / g), both clipped to
   POS_TILT_MAX. Omega_r is estimated from the previous motor commands.
@@ -25,7 +27,7 @@ import math
 import numpy as np
 from numba import njit
 
-from .control.laws import CS_BLOCK, axis_update, reset_axis
+from .control.laws import CS_BLOCK, CS_SAT, axis_update, reset_axis
 from .mixer import MOTOR_CMD_TO_W2, mix
 from .params import (
     AXIS_BLOCK, AXIS_PITCH, AXIS_ROLL, AXIS_X, AXIS_Y, AXIS_YAW, AXIS_Z, P, axis_base,
@@ -58,6 +60,11 @@ def new_state(g: np.ndarray) -> np.ndarray:
 
 
 @njit(cache=True)
+def _sign(v: float) -> float:
+    return 1.0 if v > 0.0 else (-1.0 if v < 0.0 else 0.0)
+
+
+@njit(cache=True)
 def _wrap(a: float) -> float:
     return math.atan2(math.sin(a), math.cos(a))
 
@@ -85,13 +92,20 @@ def cascade_update(m: np.ndarray, r: np.ndarray, g: np.ndarray, cs: np.ndarray, 
     a_f = cpsi * a_n + spsi * a_e
     a_r = -spsi * a_n + cpsi * a_e
     tilt = g[P.POS_TILT_MAX]
-    theta_ref = min(max(-math.atan(a_f / grav), -tilt), tilt)
-    phi_ref = min(max(math.atan(a_r * math.cos(theta_ref) / grav), -tilt), tilt)
+    theta_raw = -math.atan(a_f / grav)
+    theta_ref = min(max(theta_raw, -tilt), tilt)
+    phi_raw = math.atan(a_r * math.cos(theta_ref) / grav)
+    phi_ref = min(max(phi_raw, -tilt), tilt)
+    tilt_saturated = theta_raw != theta_ref or phi_raw != phi_ref
+    cs[AXIS_X * CS_BLOCK + CS_SAT] = _sign(a_n) if tilt_saturated else 0.0
+    cs[AXIS_Y * CS_BLOCK + CS_SAT] = _sign(a_e) if tilt_saturated else 0.0
 
     # Altitude loop -> u1 (eq. 59 in h = -z).
     a_h = axis_update(alt_law, r[2] + m[2], m[5], 0.0, dt, g, _BASE_Z, cs, AXIS_Z * CS_BLOCK)
     tilt_factor = max(math.cos(phi) * math.cos(theta), 0.5)
     u1 = mass * (grav + a_h) / tilt_factor
+    thrust_max = g[P.THR_MAX_N]
+    cs[AXIS_Z * CS_BLOCK + CS_SAT] = 1.0 if u1 >= thrust_max else (-1.0 if u1 <= 0.0 else 0.0)
 
     # Attitude loops -> u2, u3, u4 (eqs. 50, 53, 56).
     w = np.sqrt(MOTOR_CMD_TO_W2 * last_cmd)
@@ -110,4 +124,4 @@ def cascade_update(m: np.ndarray, r: np.ndarray, g: np.ndarray, cs: np.ndarray, 
     diag[D_U4] = u[3]
     diag[D_PHI_REF] = phi_ref
     diag[D_THETA_REF] = theta_ref
-    return mix(u, g[P.MDL_KT], g[P.MDL_KQ], g[P.MDL_ARM], g[P.THR_MAX_N])
+    return mix(u, g[P.MDL_KT], g[P.MDL_KQ], g[P.MDL_ARM], thrust_max)

@@ -5,7 +5,7 @@ e = x_ref - x, its rate e_dot = x_ref_dot - x_dot and a reference acceleration a
 returns the acceleration command a.
 
 PID (the paper's baseline):
-    a = Kp e + Ki I + Kd e_dot,                        I = int e dt, |I| <= ILIM
+    a = Kp e + Ki I + Kd e_dot,                        I = int e dt, |I| <= ILIM, not while saturated
 
 SMC (eqs. 44-46 with a fixed switching gain, eqs. 48-59):
     s = Kp e + Ki I + Kd e_dot                                                    (eq. 44)
@@ -41,8 +41,8 @@ from ..params import (
 )
 
 # Per-axis controller state layout.
-CS_INT, CS_KA, CS_S, CS_E, CS_EDOT, CS_OUT = range(6)
-CS_BLOCK = 6
+CS_INT, CS_KA, CS_S, CS_E, CS_EDOT, CS_OUT, CS_SAT = range(7)
+CS_BLOCK = 7
 
 
 @njit(cache=True)
@@ -80,23 +80,31 @@ def reset_axis(cs: np.ndarray, base: int, g: np.ndarray, gbase: int) -> None:
     cs[base + CS_E] = 0.0
     cs[base + CS_EDOT] = 0.0
     cs[base + CS_OUT] = 0.0
+    cs[base + CS_SAT] = 0.0
 
 
 @njit(cache=True)
 def axis_update(law: int, e: float, e_dot: float, a_ref: float, dt: float, g: np.ndarray, gbase: int,
                 cs: np.ndarray, base: int) -> float:
-    """Acceleration command of one axis; updates the axis state cs[base:base+CS_BLOCK]."""
+    """Acceleration command of one axis; updates the axis state cs[base:base+CS_BLOCK].
+
+    Anti-windup (all laws): cs[CS_SAT] is +1/-1 when the cascade found this axis's last command
+    saturated high/low; the integrator then does not integrate an error that pushes further into
+    the limit (conditional integration), and is clamped to +-ILIM.
+    """
     integral = cs[base + CS_INT]
+    winding = cs[base + CS_SAT] * e > 0.0
     if law == LAW_PID:
         a = g[gbase + PID_KP] * e + g[gbase + PID_KI] * integral + g[gbase + PID_KD] * e_dot
         lim = g[gbase + PID_ILIM]
-        integral = min(max(integral + e * dt, -lim), lim)
+        if not winding:
+            integral = min(max(integral + e * dt, -lim), lim)
         s = 0.0
     else:
         kp = g[gbase + SMC_KP]
         ki = g[gbase + SMC_KI]
         kd = g[gbase + SMC_KD]
-        in_band = abs(e) < g[gbase + SMC_IBAND]
+        in_band = abs(e) < g[gbase + SMC_IBAND] and not winding
         i_dot = e if in_band else 0.0
         s = kp * e + ki * integral + kd * e_dot                              # eq. 44
         if law == LAW_MASMC:
