@@ -117,8 +117,8 @@ def main(argv=None) -> int:
                 gcs.poll()
         for t_us, meas in hil.receive():
             try:
+                gcs.poll()                    # commands that arrived act from this frame on
                 cmd = stack.update(t_us, meas)
-                gcs.poll()                    # commands from the ground act on the next frame
                 gcs.on_sim_step()             # forwards world commands before the actuators
             except Exception as exc:          # keep flying on the last command and say why
                 log(f"error in the control step at t={t_us * 1e-6:.3f} s: {exc!r}")

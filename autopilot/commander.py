@@ -217,7 +217,7 @@ class FlightStack:
             m = self.measurement
             self.reference[:] = (m[0], m[1], -m[2], m[8])
         self.disarm_at_us = None
-        executor.start(self.time_us, first)
+        executor.start(first)
         self.executor = executor
         self._set_state(state)
         if state == State.MISSION:

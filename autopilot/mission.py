@@ -36,7 +36,7 @@ class WorldCommand:
 @dataclass
 class ItemProgress:
     index: int
-    started_us: int
+    started_us: int | None = None      # set by the first update that runs the item
     reached_us: int | None = None
 
 
@@ -49,8 +49,9 @@ class MissionExecutor:
     finished: bool = False
     landed_by_mission: bool = False
 
-    def start(self, t_us: int, index: int = 0) -> None:
-        self.progress = ItemProgress(index, t_us) if index < len(self.items) else None
+    def start(self, index: int = 0) -> None:
+        """Make item `index` current; it starts at the next update (the next control step)."""
+        self.progress = ItemProgress(index) if index < len(self.items) else None
         self.finished = self.progress is None
 
     @property
@@ -70,12 +71,14 @@ class MissionExecutor:
             if self.progress is None:
                 return
             item = self.items[self.progress.index]
+            if self.progress.started_us is None:
+                self.progress.started_us = t_us
             if not self._step_item(item, t_us, dt_s, pos_ned, on_ground, ref, params):
                 return
             self.reached.append(item.seq)
             nxt = self.progress.index + 1
             if nxt < len(self.items):
-                self.progress = ItemProgress(nxt, t_us)
+                self.progress = ItemProgress(nxt, t_us)   # chained items start in this same step
             else:
                 self.progress = None
                 self.finished = True

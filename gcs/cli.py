@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import time
 from pathlib import Path
 
 
@@ -44,9 +45,240 @@ def _cmd_paper(args: argparse.Namespace) -> int:
     return 0
 
 
+# ----------------------------------------------------------------------------- stack and vehicle
+
+def _add_stack_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--instance", "-i", type=int, default=0, help="instance number i (ports per DESIGN.md)")
+    p.add_argument("--controller", choices=("masmc", "smc", "pid"), default="masmc")
+    p.add_argument("--realtime", action="store_true", help="run the SITL in real time instead of lockstep")
+    p.add_argument("--speed", type=float, default=0.0, help="lockstep pacing S x real time (0 = as fast as possible)")
+    p.add_argument("--perturb", default=None, help="SITL process perturbation, e.g. thrust=1.3,torque=1.3")
+    p.add_argument("--seed", type=int, default=0, help="SITL sensor noise seed")
+    p.add_argument("--params", default=None, help="autopilot parameter file (MAVProxy 'param save' format)")
+    p.add_argument("--no-pin", action="store_true", help="do not pin SITL and autopilot to one core in lockstep")
+    p.add_argument("--zenoh-connect", default=None, metavar="ENDPOINT", help="join this Zenoh router")
+
+
+def _stack_config(args):
+    from .launcher import StackConfig
+    return StackConfig(instance=args.instance, controller=args.controller, realtime=args.realtime, speed=args.speed,
+                       perturb=args.perturb, seed=args.seed, params_file=args.params, pin_cpu=not args.no_pin,
+                       zenoh_connect=args.zenoh_connect)
+
+
+def _add_up(sub) -> None:
+    p = sub.add_parser("up", help="start a SITL and an autopilot, supervise them until Ctrl-C",
+                       description="Start spider-sitl and spider-autopilot for instance i, wait until the vehicle "
+                                   "is ready, then supervise: if one dies the other is stopped and the exit code is 1.")
+    _add_stack_options(p)
+    p.set_defaults(func=_cmd_up)
+
+
+def _cmd_up(args) -> int:
+    from .launcher import Stack, StackError, ports, supervise
+    stack = Stack(_stack_config(args))
+    try:
+        stack.start()
+    except StackError as exc:
+        print(f"spider-gcs up: {exc}", file=sys.stderr)
+        return 1
+    pt = ports(args.instance)
+    print(f"instance {args.instance} ready: system id {1 + args.instance}; ground station udp 14550, "
+          f"API udp {pt['api']}, HIL udp {pt['hil']}", flush=True)
+    return supervise(stack)
+
+
+def _add_fly(sub) -> None:
+    p = sub.add_parser("fly", help="fly a mission file end to end and print the performance indexes",
+                       description="Start a stack (unless --connect names a running vehicle), upload FILE, arm, "
+                                   "start, send the scheduled disturbances, follow MISSION_ITEM_REACHED until "
+                                   "landed and disarmed, then print the indexes. Exit 0 only if the mission completed.")
+    p.add_argument("file", help="mission file (.waypoints or .plan, MAV_FRAME_LOCAL_NED)")
+    _add_stack_options(p)
+    p.add_argument("--connect", default=None, help="pymavlink URL of a running vehicle (no stack is started)")
+    p.add_argument("--disturb", action="append", default=[], metavar="AT,FX,FY,FZ,DUR",
+                   help="force disturbance at AT s after mission start: FX FY FZ N (NED) for DUR s")
+    p.add_argument("--timeout", type=float, default=600.0, help="wall-clock limit for the whole flight [s]")
+    p.add_argument("--tlog", default=None, help="record the GCS link as a MAVLink .tlog")
+    p.set_defaults(func=_cmd_fly)
+
+
+def _cmd_fly(args) -> int:
+    from autopilot.mission_item import NAV_LAND
+    from . import metrics
+    from .fly import ScheduledDisturbance, fly_mission
+    from .launcher import Stack, StackError, ports
+    from .mission_files import MissionFileError, load_mission
+    from .vehicle_client import LinkError, VehicleClient
+    try:
+        items = load_mission(args.file)
+        disturbances = [ScheduledDisturbance.parse(d) for d in args.disturb]
+    except (MissionFileError, ValueError, OSError) as exc:
+        print(f"spider-gcs fly: {exc}", file=sys.stderr)
+        return 2
+    stack = None
+    try:
+        if args.connect is None:
+            stack = Stack(_stack_config(args)).start()
+        url = args.connect or f"udpin:127.0.0.1:{ports(args.instance)['api']}"
+        client = VehicleClient(url, tlog=args.tlog)
+
+        def progress(seq, total):
+            print(f"  item {seq + 1}/{total} reached", file=sys.stderr, flush=True)
+        try:
+            wall0 = time.monotonic()
+            log = fly_mission(client, items, disturbances, timeout_s=args.timeout, progress=progress)
+            wall = time.monotonic() - wall0
+        finally:
+            client.close()
+    except (StackError, LinkError, OSError) as exc:
+        print(f"spider-gcs fly: {exc}", file=sys.stderr)
+        return 1
+    finally:
+        if stack is not None:
+            stack.stop()
+    s = log.samples()
+    t_end = float(s.t_s[-1]) if s.t_s.size else 0.0
+    horiz = metrics.error_indexes(s.t_s, metrics.horizontal_error(s.north_m, s.east_m, s.ref_north_m, s.ref_east_m),
+                                  0.0, t_end + 1.0)
+    alt = metrics.error_indexes(s.t_s, s.ref_alt_m - s.alt_m, 0.0, t_end + 1.0)
+    print(f"mission {args.file}: {'completed' if log.completed else 'NOT completed'}; "
+          f"items reached {log.reached}; {t_end:.2f} s sim in {wall:.2f} s wall")
+    for line in log.acks:
+        print(f"  {line}")
+    print("index          horizontal      altitude")
+    for k in ("ISE", "IAE", "ITAE"):
+        print(f"{k:<6} {horiz[k]:>16.6g} {alt[k]:>13.6g}")
+    ends_with_land = bool(items) and items[-1].command == NAV_LAND
+    return 0 if log.completed and ends_with_land else 1
+
+
+def _with_client(args, action) -> int:
+    from .vehicle_client import LinkError, VehicleClient
+    try:
+        client = VehicleClient(args.connect, timeout_s=args.timeout)
+    except (LinkError, OSError) as exc:
+        print(f"spider-gcs {args.command}: {exc}", file=sys.stderr)
+        return 1
+    try:
+        out = action(client)
+        return 0 if out is None else out
+    except (LinkError, ValueError, OSError) as exc:
+        print(f"spider-gcs {args.command}: {exc}", file=sys.stderr)
+        return 1
+    finally:
+        client.close()
+
+
+def _add_oneshot(sub, name: str, help_: str, func, extra=None) -> None:
+    p = sub.add_parser(name, help=help_, description=help_)
+    p.add_argument("--connect", default="udpin:127.0.0.1:14550",
+                   help="pymavlink URL of the vehicle (default: listen on the ground-station port 14550)")
+    p.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for the vehicle")
+    if extra:
+        extra(p)
+    p.set_defaults(func=func)
+
+
+def _cmd_upload(args) -> int:
+    from .mission_files import MissionFileError, load_mission
+    try:
+        items = load_mission(args.file)
+    except (MissionFileError, OSError) as exc:
+        print(f"spider-gcs upload: {exc}", file=sys.stderr)
+        return 2
+    return _with_client(args, lambda c: print(f"uploaded {len(items)} items") if c.upload_mission(items) is None else 0)
+
+
+def _cmd_download(args) -> int:
+    from .mission_files import save_mission
+
+    def act(c):
+        items = c.download_mission()
+        save_mission(args.file, items)
+        print(f"downloaded {len(items)} items to {args.file}")
+    return _with_client(args, act)
+
+
+def _simple(command_id, *params):
+    def run(args) -> int:
+        p = [getattr(args, name) if isinstance(name, str) else name for name in params]
+        return _with_client(args, lambda c: print(f"{args.command}: accepted") if c.command(command_id, *p) is not None else 0)
+    return run
+
+
+def _cmd_status(args) -> int:
+    def act(c):
+        c.wait_for(lambda m: m.get_type() == "LOCAL_POSITION_NED", args.timeout, "LOCAL_POSITION_NED")
+        hb = c.heartbeat
+        armed = bool(hb.base_mode & 128)
+        from autopilot.commander import PX4_SUB
+        sub_mode = (hb.custom_mode >> 24) & 0xFF
+        names = {v: k.name for k, v in PX4_SUB.items() if k.name not in ("DISARMED", "ARMED")}
+        mode = names.get(sub_mode, "ARMED" if armed else "DISARMED") if sub_mode != 1 else ("ARMED" if armed else "DISARMED")
+        pos = c.conn.messages["LOCAL_POSITION_NED"]
+        print(f"system {c.target}: {mode}, armed={armed}, status={hb.system_status}, "
+              f"position NED ({pos.x:.3f}, {pos.y:.3f}, {pos.z:.3f}) m at t={pos.time_boot_ms / 1000:.3f} s")
+    return _with_client(args, act)
+
+
+def _add_param(sub) -> None:
+    p = sub.add_parser("param", help="parameter protocol: get, set, save, load")
+    p.add_argument("action", choices=("get", "set", "save", "load"))
+    p.add_argument("args", nargs="*", help="get NAME | set NAME VALUE | save FILE | load FILE")
+    p.add_argument("--connect", default="udpin:127.0.0.1:14550")
+    p.add_argument("--timeout", type=float, default=10.0)
+    p.set_defaults(func=_cmd_param)
+
+
+def _cmd_param(args) -> int:
+    want = {"get": 1, "set": 2, "save": 1, "load": 1}[args.action]
+    if len(args.args) != want:
+        print(f"spider-gcs param {args.action}: expected {want} argument(s)", file=sys.stderr)
+        return 2
+
+    def act(c):
+        if args.action == "get":
+            print(f"{args.args[0]} {c.param_get(args.args[0]):.9g}")
+        elif args.action == "set":
+            print(f"{args.args[0]} {c.param_set(args.args[0], float(args.args[1])):.9g}")
+        elif args.action == "save":
+            values = c.param_list()
+            with open(args.args[0], "w") as f:
+                for name in sorted(values):
+                    f.write(f"{name:<16} {values[name]:.9g}\n")
+            print(f"saved {len(values)} parameters to {args.args[0]}")
+        else:
+            from autopilot.__main__ import load_param_file
+            values = load_param_file(args.args[0])
+            for name, value in values.items():
+                c.param_set(name, value)
+            print(f"loaded {len(values)} parameters from {args.args[0]}")
+    return _with_client(args, act)
+
+
+def _add_vehicle_commands(sub) -> None:
+    _add_oneshot(sub, "upload", "upload a mission file", _cmd_upload, lambda p: p.add_argument("file"))
+    _add_oneshot(sub, "download", "download the vehicle's mission to a file", _cmd_download,
+                 lambda p: p.add_argument("file"))
+    _add_oneshot(sub, "arm", "arm the vehicle", _simple(400, 1))
+    _add_oneshot(sub, "disarm", "disarm the vehicle (on the ground)", _simple(400, 0))
+    _add_oneshot(sub, "takeoff", "take off to ALT metres", _simple(22, 0, 0, 0, 0, 0, 0, "alt"),
+                 lambda p: p.add_argument("alt", type=float))
+    _add_oneshot(sub, "land", "land here", _simple(21))
+    _add_oneshot(sub, "start", "start the uploaded mission", _simple(300, 0, 0))
+    _add_oneshot(sub, "disturb", "external force FX FY FZ [N, NED] for DURATION [s] (MAV_CMD_USER_1)",
+                 _simple(31010, "fx", "fy", "fz", "duration"),
+                 lambda p: [p.add_argument(n, type=float) for n in ("fx", "fy", "fz", "duration")])
+    _add_oneshot(sub, "perturb", "process perturbation scales (MAV_CMD_USER_2; 1.0 = nominal)",
+                 _simple(31011, "mass", "inertia", "thrust", "torque"),
+                 lambda p: [p.add_argument(f"--{n}", type=float, default=1.0) for n in ("mass", "inertia", "thrust", "torque")])
+    _add_oneshot(sub, "status", "print the vehicle's state and position", _cmd_status)
+
+
 # ------------------------------------------------------------------------------------------- main
 
-_SUBCOMMANDS = (_add_paper,)
+_SUBCOMMANDS = (_add_paper, _add_up, _add_fly, _add_vehicle_commands, _add_param)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,188 @@
+"""Launcher: start a SITL and an autopilot for instance i, wait until ready, supervise, stop cleanly.
+
+Ports of instance i (DESIGN.md): HIL 4560+i (SITL), GCS link 18570+i -> 14550, API link
+14580+i -> 14540+i (autopilot), Zenoh router 7447+i. Readiness is checked on the API port by a
+short-lived listener that is closed again once the vehicle's heartbeat says it has sensor data
+(MAV_STATE_STANDBY), so the user's MAVSDK or script can bind it afterwards.
+
+In lockstep the two processes alternate; pinning both to one core avoids the cross-core wake-up
+(~35 us a frame here), so by default they share core (i mod ncpu) in lockstep.
+"""
+from __future__ import annotations
+
+import ctypes
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+
+PR_SET_PDEATHSIG = 1
+MAV_STATE_STANDBY = 3
+
+
+def _child_setup(cpu: int | None):
+    def setup():
+        # Die with the launcher even if it is SIGKILLed: no orphans.
+        try:
+            ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+        except OSError:
+            pass
+        if cpu is not None:
+            try:
+                os.sched_setaffinity(0, {cpu})
+            except OSError:
+                pass
+    return setup
+
+
+def ports(instance: int) -> dict[str, int]:
+    return {"hil": 4560 + instance, "gcs_local": 18570 + instance, "api_local": 14580 + instance,
+            "api": 14540 + instance, "zenoh": 7447 + instance}
+
+
+def instance_is_free(instance: int) -> bool:
+    for port in ports(instance).values():
+        for kind in (socket.SOCK_DGRAM, socket.SOCK_STREAM):
+            s = socket.socket(socket.AF_INET, kind)
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                return False
+            finally:
+                s.close()
+    return True
+
+
+def free_instance(start: int = 0, stop: int = 100) -> int:
+    for i in range(start, stop):
+        if instance_is_free(i):
+            return i
+    raise RuntimeError(f"no free instance in {start}..{stop - 1}")
+
+
+@dataclass
+class StackConfig:
+    instance: int = 0
+    controller: str = "masmc"
+    realtime: bool = False
+    speed: float = 0.0
+    perturb: str | None = None
+    seed: int = 0
+    params_file: str | None = None
+    sitl_args: list[str] = field(default_factory=list)
+    autopilot_args: list[str] = field(default_factory=list)
+    pin_cpu: bool = True
+    zenoh_connect: str | None = None
+
+
+class StackError(RuntimeError):
+    pass
+
+
+class Stack:
+    """A running SITL + autopilot pair. Use as a context manager; stop() is idempotent."""
+
+    def __init__(self, config: StackConfig, log=None):
+        self.config = config
+        self.log = log or (lambda m: print(f"spider-gcs: {m}", file=sys.stderr, flush=True))
+        self.procs: dict[str, subprocess.Popen] = {}
+
+    def start(self, ready_timeout_s: float = 30.0) -> "Stack":
+        c = self.config
+        cpu = (c.instance % os.cpu_count()) if (c.pin_cpu and not c.realtime) else None
+        sitl = [sys.executable, "-m", "sitl", "--instance", str(c.instance), "--seed", str(c.seed)]
+        sitl += ["--realtime"] if c.realtime else (["--speed", str(c.speed)] if c.speed else [])
+        if c.perturb:
+            sitl += ["--perturb", c.perturb]
+        ap = [sys.executable, "-m", "autopilot", "--instance", str(c.instance), "--controller", c.controller]
+        if c.params_file:
+            ap += ["--params", c.params_file]
+        if c.zenoh_connect:
+            sitl += ["--zenoh-connect", c.zenoh_connect]
+            ap += ["--zenoh-connect", c.zenoh_connect]
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        try:
+            for name, cmd in (("spider-sitl", sitl + c.sitl_args), ("spider-autopilot", ap + c.autopilot_args)):
+                self.procs[name] = subprocess.Popen(cmd, env=env, preexec_fn=_child_setup(cpu))
+            self.wait_ready(ready_timeout_s)
+        except BaseException:
+            self.stop()
+            raise
+        return self
+
+    def wait_ready(self, timeout_s: float) -> None:
+        """Heartbeat with MAV_STATE_STANDBY on the API port, from a listener closed right after."""
+        from .vehicle_client import LinkError, VehicleClient
+        deadline = time.monotonic() + timeout_s
+        url = f"udpin:127.0.0.1:{ports(self.config.instance)['api']}"
+        while True:
+            self.check_alive()
+            try:
+                client = VehicleClient(url, timeout_s=1.0)
+            except LinkError:
+                client = None
+            except OSError as exc:
+                raise StackError(f"cannot listen on {url} to check readiness: {exc}") from exc
+            if client is not None:
+                try:
+                    client.wait_for(lambda m: m.get_type() == "HEARTBEAT" and m.system_status == MAV_STATE_STANDBY,
+                                    1.0, "a ready heartbeat")
+                    return
+                except LinkError:
+                    pass
+                finally:
+                    client.close()
+            if time.monotonic() > deadline:
+                raise StackError(f"instance {self.config.instance} not ready after {timeout_s:g} s")
+
+    def check_alive(self) -> None:
+        for name, p in self.procs.items():
+            code = p.poll()
+            if code is not None:
+                raise StackError(f"{name} (pid {p.pid}) exited with code {code}")
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        for p in self.procs.values():
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + timeout_s
+        for p in self.procs.values():
+            try:
+                p.wait(max(deadline - time.monotonic(), 0.01))
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait(2.0)
+
+    def __enter__(self) -> "Stack":
+        return self.start() if not self.procs else self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+
+def supervise(stack: Stack) -> int:
+    """Run until SIGINT/SIGTERM (exit 0) or a child dies (stop the other, exit 1 naming it)."""
+    stopping = False
+
+    def on_signal(signum, frame):
+        nonlocal stopping
+        stopping = True
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        while not stopping:
+            try:
+                stack.check_alive()
+            except StackError as exc:
+                stack.log(f"{exc}; stopping the stack")
+                stack.stop()
+                return 1
+            time.sleep(0.1)
+        stack.log("stopping the stack")
+        stack.stop()
+        return 0
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)

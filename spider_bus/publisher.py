@@ -1,0 +1,149 @@
+"""TelemetryPublisher: the one way sitl and autopilot put samples on the telemetry bus.
+
+Each sample is a JSON object ``{"t_us": <sim time>, "seq": <n>, **payload}`` published on
+``spider/<instance>/<source>/<topic>`` with RELIABLE reliability and BLOCK congestion control
+(Zenoh's default DROP loses samples under load; BLOCK makes a slow subscriber slow the publisher
+down instead). ``seq`` counts from 0 per topic, so a capture can count exactly what it missed.
+
+Encoding cost (one ``sitl/state`` sample, 14 vectors/scalars, ~420 B of JSON; this machine,
+benchmarks/bench_telemetry.py): ``json.dumps(d).encode()`` 9.4 us, ``msgspec.json.Encoder.encode``
+1.1 us, i.e. ~8x cheaper. A whole ``publish()`` (dict merge + encode + Zenoh put) costs ~5 us.
+
+Closing: call ``close()`` (or use ``with``) before the process exits. It undeclares the publishers
+and closes the session, which hands everything already put to the router; samples still queued
+in a session that is simply dropped at interpreter exit are not guaranteed to leave. An atexit
+hook closes a publisher that was not closed, but only for normal interpreter exit, not for
+``os._exit`` or a signal that kills the process.
+"""
+from __future__ import annotations
+
+import atexit
+import threading
+import time
+import weakref
+
+import msgspec
+import zenoh
+
+from .keys import check_topic, default_endpoint, make_key
+from .router import open_session
+
+
+def _enc_hook(obj):
+    """numpy arrays and numpy scalars (np.float64 is a float already) -> Python lists/numbers."""
+    tolist = getattr(obj, "tolist", None)
+    if tolist is not None:
+        return tolist()
+    raise NotImplementedError(f"cannot encode {type(obj).__name__} in telemetry")
+
+
+def _close_ref(ref):
+    pub = ref()
+    if pub is not None:
+        pub.close()
+
+
+class TelemetryPublisher:
+    """Publishes telemetry samples of one process (``source``) of one vehicle instance."""
+
+    def __init__(self, instance: int, source: str, connect: str | None = None, *,
+                 open_timeout_s: float = 2.0):
+        """Connect to the router at ``connect`` (default ``tcp/127.0.0.1:7447+instance``).
+
+        Raises spider_bus.BusUnavailable within about ``open_timeout_s`` if it cannot be reached.
+        """
+        make_key(instance, source, "probe")          # validates instance and source
+        self.instance = instance
+        self.source = source
+        self.endpoint = connect or default_endpoint(instance)
+        self._session = open_session(self.endpoint, timeout_s=open_timeout_s)
+        self._pubs: dict[str, zenoh.Publisher] = {}
+        self._seq: dict[str, int] = {}
+        self._lock = threading.Lock()
+        self._encode = msgspec.json.Encoder(enc_hook=_enc_hook).encode
+        self._closed = False
+        self._atexit = lambda ref=weakref.ref(self): _close_ref(ref)
+        atexit.register(self._atexit)
+
+    # -- publishing ---------------------------------------------------------------------------
+    def key(self, topic: str) -> str:
+        return make_key(self.instance, self.source, topic)
+
+    def _publisher(self, topic: str) -> zenoh.Publisher:
+        pub = self._pubs.get(topic)
+        if pub is None:
+            if self._closed:
+                raise RuntimeError("TelemetryPublisher is closed")
+            pub = self._session.declare_publisher(
+                self.key(topic),
+                encoding=zenoh.Encoding.APPLICATION_JSON,
+                congestion_control=zenoh.CongestionControl.BLOCK,
+                reliability=zenoh.Reliability.RELIABLE,
+            )
+            self._pubs[topic] = pub
+            self._seq.setdefault(topic, 0)
+        return pub
+
+    def publish(self, topic: str, sim_time_us: int, payload: dict) -> int:
+        """Publish ``payload`` (a dict; numpy arrays allowed) stamped with ``sim_time_us``.
+
+        Returns the sample's ``seq``. ``payload`` must not carry ``t_us`` or ``seq`` itself.
+        Blocks (never drops) while the link to the router is congested.
+        """
+        t_us = int(sim_time_us)
+        if t_us < 0:
+            raise ValueError(f"sim_time_us must be >= 0, got {sim_time_us!r}")
+        if "t_us" in payload or "seq" in payload:
+            raise ValueError("payload must not contain 't_us' or 'seq': publish() sets them")
+        with self._lock:
+            pub = self._pubs.get(topic) or self._publisher(topic)
+            seq = self._seq[topic]
+            data = self._encode({"t_us": t_us, "seq": seq, **payload})
+            pub.put(data)
+            self._seq[topic] = seq + 1
+        return seq
+
+    def wait_for_subscriber(self, topic: str, timeout_s: float = 2.0) -> bool:
+        """Wait until some subscriber (e.g. a capture) matches ``topic``; False on timeout.
+
+        Zenoh keeps no history: samples put before a subscriber exists are not delivered to it.
+        """
+        check_topic(topic)
+        with self._lock:
+            pub = self._publisher(topic)
+        deadline = time.monotonic() + timeout_s
+        while not pub.matching_status:
+            if time.monotonic() >= deadline:
+                return False
+            time.sleep(0.01)
+        return True
+
+    def counts(self) -> dict[str, int]:
+        """Samples published so far per topic (= the next seq)."""
+        with self._lock:
+            return dict(self._seq)
+
+    # -- lifetime -----------------------------------------------------------------------------
+    def close(self) -> None:
+        """Undeclare every publisher and close the session. Idempotent."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            pubs, self._pubs = list(self._pubs.values()), {}
+        try:
+            for pub in pubs:
+                pub.undeclare()
+        finally:
+            self._session.close()
+            atexit.unregister(self._atexit)
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()

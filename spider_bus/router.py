@@ -1,0 +1,109 @@
+"""Zenoh sessions for the telemetry bus: an in-process router and client sessions.
+
+Every session here has multicast and gossip scouting off, so nothing is discovered or announced
+beyond the endpoints given (DESIGN.md: nothing listens beyond loopback unless asked).
+
+Connecting processes use ``mode: "client"``: a router hosted by Python brokers client<->client
+traffic with gossip off, while peer<->peer through it loses everything unless gossip is on.
+"""
+from __future__ import annotations
+
+import json
+import signal
+import sys
+import threading
+
+import zenoh
+
+from .keys import default_endpoint
+
+_NO_SCOUTING = {"multicast": {"enabled": False}, "gossip": {"enabled": False}}
+
+
+class BusUnavailable(ConnectionError):
+    """The Zenoh router could not be reached (or could not be started) in time."""
+
+
+def _config(doc: dict) -> zenoh.Config:
+    return zenoh.Config.from_json5(json.dumps(doc))
+
+
+def start_router(endpoint: str = default_endpoint(0)) -> zenoh.Session:
+    """Host a Zenoh router in this process, listening only on ``endpoint``.
+
+    Returns its session (close it to stop the router); the same session can also publish and
+    subscribe. Raises BusUnavailable at once if the endpoint cannot be listened on
+    (e.g. the port is taken).
+    """
+    conf = _config({
+        "mode": "router",
+        "listen": {"endpoints": [endpoint]},
+        "connect": {"endpoints": []},
+        "scouting": _NO_SCOUTING,
+    })
+    try:
+        return zenoh.open(conf)
+    except zenoh.ZError as exc:
+        raise BusUnavailable(f"cannot start a Zenoh router listening on {endpoint}: {exc}") from None
+
+
+def open_session(connect: str, *, mode: str = "client", timeout_s: float = 2.0) -> zenoh.Session:
+    """Open a session to the router at ``connect`` (e.g. ``tcp/127.0.0.1:7447``).
+
+    Retries for up to ``timeout_s`` (so a router starting at the same time is found), then raises
+    BusUnavailable. A watchdog thread bounds the wait even if the connect itself hangs.
+    """
+    if mode not in ("client", "peer"):
+        raise ValueError(f"mode must be 'client' or 'peer', got {mode!r}")
+    timeout_ms = max(1, int(timeout_s * 1000))
+    conf = _config({
+        "mode": mode,
+        "connect": {
+            "endpoints": [connect],
+            "timeout_ms": timeout_ms,
+            "exit_on_failure": True,
+            "retry": {"period_init_ms": 100, "period_max_ms": 400, "period_increase_factor": 2},
+        },
+        "listen": {"endpoints": []},
+        "scouting": _NO_SCOUTING,
+    })
+    result: dict = {}
+
+    def opener():
+        try:
+            result["session"] = zenoh.open(conf)
+        except Exception as exc:          # ZError, or a bad endpoint string
+            result["error"] = exc
+        if result.get("abandoned") and "session" in result:
+            result["session"].close()     # the caller gave up on us: do not leak a live session
+
+    th = threading.Thread(target=opener, name="zenoh-open", daemon=True)
+    th.start()
+    th.join(timeout_s + 1.0)
+    if th.is_alive():
+        result["abandoned"] = True
+        raise BusUnavailable(f"Zenoh router at {connect} did not answer within {timeout_s + 1.0:.1f} s")
+    if "error" in result:
+        raise BusUnavailable(f"cannot reach the Zenoh router at {connect}: {result['error']}") from None
+    return result["session"]
+
+
+def main(argv=None) -> int:
+    """``python -m spider_bus.router [ENDPOINT]``: a standalone loopback router until SIGINT/SIGTERM."""
+    argv = sys.argv[1:] if argv is None else argv
+    endpoint = argv[0] if argv else default_endpoint(0)
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    session = start_router(endpoint)
+    print(f"zenoh router listening on {endpoint}", flush=True)
+    try:
+        while not stop.wait(0.5):
+            pass
+    finally:
+        session.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,135 @@
+"""JSON Schemas (draft 2020-12) of every telemetry topic, keyed by ``<source>/<topic>``.
+
+These are the contract between the publishers (sitl, autopilot) and the ground side (capture,
+replay, reports). Captures store them in the MCAP file (schema encoding ``jsonschema``).
+Objects are closed (``additionalProperties: false``): a new field is a contract change, made here.
+
+Numbers are JSON numbers. msgspec encodes a non-finite float (NaN, inf) as ``null``, which these
+schemas reject except where ``null`` is allowed on purpose (``sonar_m`` out of range, ``s`` and
+``k_a`` of laws that have no sliding surface or adaptive gain).
+"""
+from __future__ import annotations
+
+from .keys import topic_of_key
+
+DRAFT = "https://json-schema.org/draft/2020-12/schema"
+ID_BASE = "https://rolling-spider-sitl.invalid/telemetry/"
+
+
+def _vec(n: int, unit: str, what: str) -> dict:
+    return {"type": "array", "items": {"type": "number"}, "minItems": n, "maxItems": n,
+            "description": f"{what} [{unit}]"}
+
+
+def _num(unit: str, what: str, *, nullable: bool = False, minimum: float | None = None) -> dict:
+    d: dict = {"type": ["number", "null"] if nullable else "number", "description": f"{what} [{unit}]"}
+    if minimum is not None:
+        d["minimum"] = minimum
+    return d
+
+
+def _count(what: str) -> dict:
+    return {"type": "integer", "minimum": 0, "description": what}
+
+
+def _closed(properties: dict, description: str = "") -> dict:
+    d = {"type": "object", "properties": properties, "required": list(properties),
+         "additionalProperties": False}
+    if description:
+        d["description"] = description
+    return d
+
+
+_HEADER = {
+    "t_us": {"type": "integer", "minimum": 0, "description": "simulation time [us since start]"},
+    "seq": {"type": "integer", "minimum": 0, "description": "per-topic sequence number, from 0, +1 per sample"},
+}
+
+
+def _topic(topic: str, title: str, properties: dict) -> dict:
+    d = _closed({**_HEADER, **properties})
+    return {"$schema": DRAFT, "$id": ID_BASE + topic, "title": title, **d}
+
+
+_LOOP = _closed({
+    "ref": _num("loop unit", "reference"),
+    "meas": _num("loop unit", "measurement"),
+    "error": _num("loop unit", "error = ref - meas"),
+    "s": _num("loop unit", "sliding surface value (null for PID)", nullable=True),
+    "k_a": _num("-", "adaptive switching gain K_a (null when the law has none)", nullable=True),
+    "out": _num("loop output unit", "loop output"),
+}, "one control loop: X, Y, Z in m; ROLL, PITCH, YAW in rad")
+
+SCHEMAS: dict[str, dict] = {
+    "sitl/state": _topic("sitl/state", "Ground-truth vehicle state", {
+        "pos_ned_m": _vec(3, "m", "position, local NED"),
+        "vel_ned_m_s": _vec(3, "m/s", "velocity, local NED"),
+        "euler_rad": _vec(3, "rad", "roll, pitch, yaw"),
+        "rates_rad_s": _vec(3, "rad/s", "body rates p, q, r"),
+        "rotor_rad_s": _vec(4, "rad/s", "rotor speeds, order 1 FL, 2 FR, 3 RR, 4 RL"),
+        "force_n": _vec(3, "N", "external force disturbance applied, NED"),
+        "perturbation": _closed({
+            "mass": _num("-", "mass scale (1 = nominal)"),
+            "inertia": _num("-", "inertia scale"),
+            "thrust": _num("-", "thrust coefficient scale"),
+            "torque": _num("-", "torque coefficient scale"),
+        }, "process perturbation scales in force"),
+    }),
+    "sitl/sensors": _topic("sitl/sensors", "Sensor frame sent to the autopilot", {
+        "gyro_rad_s": _vec(3, "rad/s", "gyro, body FRD"),
+        "accel_m_s2": _vec(3, "m/s^2", "specific force, body FRD"),
+        "pressure_hpa": _num("hPa", "static pressure"),
+        "baro_alt_m": _num("m", "barometric altitude"),
+        "sonar_m": _num("m", "sonar range, null when out of range or disabled", nullable=True),
+    }),
+    "sitl/link": _topic("sitl/link", "HIL link statistics", {
+        "frames": _count("sensor frames sent"),
+        "missed": _count("frames whose actuator message came late (real-time mode)"),
+        "stalls": _count("lockstep steps that waited longer than the stall warning"),
+        "waiting_s": _num("s", "wall time spent waiting for the autopilot", minimum=0),
+    }),
+    "autopilot/control": _topic("autopilot/control", "Controller internals, one sample per control step", {
+        "mode": {"type": "string", "description": "flight mode"},
+        "mission_seq": {"type": "integer", "description": "current mission item (-1 = none)"},
+        "reference": _closed({
+            "north_m": _num("m", "position reference, north"),
+            "east_m": _num("m", "position reference, east"),
+            "alt_m": _num("m", "altitude reference (up)"),
+            "yaw_rad": _num("rad", "yaw reference"),
+        }),
+        "loops": _closed({name: _LOOP for name in ("X", "Y", "Z", "ROLL", "PITCH", "YAW")}),
+        "u": {**_vec(4, "N, N m, N m, N m", "u1 total thrust, u2..u4 roll, pitch, yaw torques")},
+        "motor_cmd": _vec(4, "command 0..500", "motor commands, rotor order 1..4"),
+    }),
+    "autopilot/event": _topic("autopilot/event", "Discrete autopilot event", {
+        "kind": {"type": "string", "description": "event kind, e.g. arm, mode, mission_item, command"},
+        "detail": {"type": "string", "description": "human-readable detail"},
+    }),
+}
+
+PERMISSIVE_SCHEMA: dict = {
+    "$schema": DRAFT,
+    "$id": ID_BASE + "unknown",
+    "title": "Sample of a topic with no registered schema",
+    "type": "object",
+}
+
+
+def schema_name(topic: str | None) -> str:
+    """``'sitl/state'`` -> ``'spider.sitl.state'``; None -> ``'spider.unknown'``."""
+    return "spider." + (topic.replace("/", ".") if topic in SCHEMAS else "unknown")
+
+
+def schema_for_key(key: str) -> tuple[str, dict, bool]:
+    """(schema name, schema, known) for a full key such as ``spider/0/sitl/state``."""
+    topic = topic_of_key(key)
+    if topic in SCHEMAS:
+        return schema_name(topic), SCHEMAS[topic], True
+    return schema_name(None), PERMISSIVE_SCHEMA, False
+
+
+def validator(schema: dict):
+    """A jsonschema Draft 2020-12 validator (jsonschema is a test/gcs-side dependency)."""
+    import jsonschema
+
+    return jsonschema.Draft202012Validator(schema, format_checker=jsonschema.FormatChecker())
