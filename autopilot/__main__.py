@@ -112,12 +112,16 @@ def main(argv=None) -> int:
             gcs.on_idle()
             gcs.poll()
             continue
+        hil_ready = False
         for key, _ in ready:
             if key.data == "gcs":
-                gcs.poll()
+                gcs.poll()                    # commands that arrived act from the next frame on
+            else:
+                hil_ready = True
+        if not hil_ready:
+            continue
         for t_us, meas in hil.receive():
             try:
-                gcs.poll()                    # commands that arrived act from this frame on
                 cmd = stack.update(t_us, meas)
                 gcs.on_sim_step()             # forwards world commands before the actuators
             except Exception as exc:          # keep flying on the last command and say why

@@ -28,6 +28,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
+from spider_link.fastlink import HIL_MESSAGES, FastLink
+
 from .sensors import Sensors
 from .vehicle import ForceDisturbance, Vehicle
 from .vehicle_params import Perturbation
@@ -85,6 +87,7 @@ class HilServer:
         self.sock.bind((host, port))
         self.mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=mavlink.MAV_COMP_ID_SYSTEM_CONTROL)
         self.mav.robust_parsing = True
+        self.fast = FastLink(1, mavlink.MAV_COMP_ID_SYSTEM_CONTROL, HIL_MESSAGES)
         self.peer: tuple[str, int] | None = None
         self.stats = LinkStats()
         self.motor_cmd = np.zeros(4)
@@ -104,8 +107,14 @@ class HilServer:
         if self.peer is None:
             self.peer = addr
             self.log(f"peer {addr[0]}:{addr[1]} connected")
+        known, rest = self.fast.unpack(data)
+        for msg_id, _, _, msg in known:
+            if msg_id == mavlink.MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS:
+                self._on_actuators(msg, addr)
+        if not rest:
+            return
         try:
-            msgs = self.mav.parse_buffer(data) or []
+            msgs = self.mav.parse_buffer(rest) or []
         except Exception as exc:       # a malformed frame must not stop the vehicle
             self._bad(f"unparsable datagram from {addr}: {exc}")
             return
@@ -158,16 +167,16 @@ class HilServer:
         v = self.vehicle
         x = v.state
         s = self.sensors.sample(x, v.acceleration_ned())
-        mav = self.mav
-        out = mav.hil_sensor_encode(t_us, *s.accel_m_s2, *s.gyro_rad_s, 0.2, 0.0, 0.4, s.pressure_hpa, 0.0,
-                                    s.baro_alt_m, 20.0, HIL_SENSOR_FIELDS).pack(mav)
+        pack = self.fast.pack
+        out = pack(mavlink.MAVLink_hil_sensor_message, t_us, *s.accel_m_s2, *s.gyro_rad_s, 0.2, 0.0, 0.4,
+                   s.pressure_hpa, 0.0, s.baro_alt_m, 20.0, HIL_SENSOR_FIELDS, 0)
         if self.sonar and s.sonar_m is not None:
-            out += mav.distance_sensor_encode(t_us // 1000, 44, 400, int(round(s.sonar_m * 100)),
-                                              mavlink.MAV_DISTANCE_SENSOR_ULTRASOUND, 0,
-                                              mavlink.MAV_SENSOR_ROTATION_PITCH_270, 0).pack(mav)
-        out += mav.odometry_encode(t_us, mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_LOCAL_NED,
-                                   x[0], x[1], x[2], euler_to_quaternion(x[6], x[7], x[8]),
-                                   x[3], x[4], x[5], x[9], x[10], x[11], NAN21, NAN21).pack(mav)
+            out += pack(mavlink.MAVLink_distance_sensor_message, t_us // 1000, 44, 400, int(round(s.sonar_m * 100)),
+                        mavlink.MAV_DISTANCE_SENSOR_ULTRASOUND, 0, mavlink.MAV_SENSOR_ROTATION_PITCH_270, 0,
+                        0.0, 0.0, (0.0, 0.0, 0.0, 0.0), 0)
+        out += pack(mavlink.MAVLink_odometry_message, t_us, mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_LOCAL_NED,
+                    x[0], x[1], x[2], euler_to_quaternion(x[6], x[7], x[8]),
+                    x[3], x[4], x[5], x[9], x[10], x[11], NAN21, NAN21, 0, 0, 0)
         return out
 
     # ---- the loop -------------------------------------------------------------------------------

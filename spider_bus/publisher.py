@@ -5,9 +5,14 @@ Each sample is a JSON object ``{"t_us": <sim time>, "seq": <n>, **payload}`` pub
 (Zenoh's default DROP loses samples under load; BLOCK makes a slow subscriber slow the publisher
 down instead). ``seq`` counts from 0 per topic, so a capture can count exactly what it missed.
 
-Encoding cost (one ``sitl/state`` sample, 14 vectors/scalars, ~420 B of JSON; this machine,
-benchmarks/bench_telemetry.py): ``json.dumps(d).encode()`` 9.4 us, ``msgspec.json.Encoder.encode``
-1.1 us, i.e. ~8x cheaper. A whole ``publish()`` (dict merge + encode + Zenoh put) costs ~5 us.
+Encoding cost per message, measured by benchmarks/bench_telemetry.py (Python 3.11, 2 CPUs):
+``sitl/state`` (366 B of JSON): ``json.dumps(d).encode()`` 8.7 us, ``msgspec.json.Encoder.encode``
+1.1 us (7.7x); a 218 B sample: 7.3 us vs 0.6 us (12x). A whole ``publish()`` of a ~200 B sample
+(dict merge + encode + Zenoh put) costs 2.2-3.2 us: 300,000-450,000 samples/s from one process.
+
+Zenoh keeps no history: a sample put before a subscriber (e.g. a capture) is known to the router
+is not delivered to it, so start captures first. (``Publisher.matching_status`` is no help here:
+in client mode it is True even with no subscriber anywhere.)
 
 Closing: call ``close()`` (or use ``with``) before the process exits. It undeclares the publishers
 and closes the session, which hands everything already put to the router; samples still queued
@@ -19,13 +24,12 @@ from __future__ import annotations
 
 import atexit
 import threading
-import time
 import weakref
 
 import msgspec
 import zenoh
 
-from .keys import check_topic, default_endpoint, make_key
+from .keys import default_endpoint, make_key
 from .router import open_session
 
 
@@ -102,21 +106,6 @@ class TelemetryPublisher:
             pub.put(data)
             self._seq[topic] = seq + 1
         return seq
-
-    def wait_for_subscriber(self, topic: str, timeout_s: float = 2.0) -> bool:
-        """Wait until some subscriber (e.g. a capture) matches ``topic``; False on timeout.
-
-        Zenoh keeps no history: samples put before a subscriber exists are not delivered to it.
-        """
-        check_topic(topic)
-        with self._lock:
-            pub = self._publisher(topic)
-        deadline = time.monotonic() + timeout_s
-        while not pub.matching_status:
-            if time.monotonic() >= deadline:
-                return False
-            time.sleep(0.01)
-        return True
 
     def counts(self) -> dict[str, int]:
         """Samples published so far per topic (= the next seq)."""

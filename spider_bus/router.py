@@ -5,6 +5,14 @@ beyond the endpoints given (DESIGN.md: nothing listens beyond loopback unless as
 
 Connecting processes use ``mode: "client"``: a router hosted by Python brokers client<->client
 traffic with gossip off, while peer<->peer through it loses everything unless gossip is on.
+
+Never subscribe through a *client* session to a router hosted in the same process. All sessions
+of a process share Zenoh's RX runtime (2 worker threads by default). With BLOCK congestion
+control the router's RX tasks block while the subscriber's queue is full, and the subscriber's
+own RX task, which would drain it, cannot run: after 5 s (``wait_before_close``) the router
+closes that subscriber's transport and every later sample is lost. Seen with 2 publisher links
+and a capture in the router's process. Subscribe on the router's own session instead
+(``local_router(endpoint)``; gcs.telemetry.capture does this by itself).
 """
 from __future__ import annotations
 
@@ -28,6 +36,18 @@ def _config(doc: dict) -> zenoh.Config:
     return zenoh.Config.from_json5(json.dumps(doc))
 
 
+_LOCAL_ROUTERS: dict[str, zenoh.Session] = {}
+
+
+def local_router(endpoint: str) -> zenoh.Session | None:
+    """The session of a router this process started on ``endpoint`` (still open), else None."""
+    session = _LOCAL_ROUTERS.get(endpoint)
+    if session is not None and session.is_closed():
+        del _LOCAL_ROUTERS[endpoint]
+        return None
+    return session
+
+
 def start_router(endpoint: str = default_endpoint(0)) -> zenoh.Session:
     """Host a Zenoh router in this process, listening only on ``endpoint``.
 
@@ -42,9 +62,11 @@ def start_router(endpoint: str = default_endpoint(0)) -> zenoh.Session:
         "scouting": _NO_SCOUTING,
     })
     try:
-        return zenoh.open(conf)
+        session = zenoh.open(conf)
     except zenoh.ZError as exc:
         raise BusUnavailable(f"cannot start a Zenoh router listening on {endpoint}: {exc}") from None
+    _LOCAL_ROUTERS[endpoint] = session
+    return session
 
 
 def open_session(connect: str, *, mode: str = "client", timeout_s: float = 2.0) -> zenoh.Session:

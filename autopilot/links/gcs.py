@@ -17,6 +17,8 @@ from dataclasses import dataclass, field
 
 from pymavlink.dialects.v20 import common as mavlink
 
+from spider_link.fastlink import STREAM_MESSAGES, FastLink
+
 from ..commander import FlightStack, Refused, State, px4_custom_mode
 from ..mission_item import (
     MAV_FRAME_LOCAL_NED, USER_1, USER_2, MissionItem, MissionItemError, validate_item,
@@ -28,6 +30,8 @@ HOME_LON_DEG = 100.7782
 HOME_ALT_M = 0.0
 EARTH_RADIUS_M = 6378137.0
 MISSION_CAPACITY = 512
+OUTBOX_MAX_BYTES = 1200      # one datagram stays below a 1500-byte MTU
+OUTBOX_MAX_AGE_S = 0.002     # wall clock: a queued frame waits at most this long
 ARM_MAGIC_FORCE = 21196
 PX4_MAIN_AUTO = 4
 PX4_SUB_TAKEOFF, PX4_SUB_LOITER, PX4_SUB_MISSION, PX4_SUB_LAND = 2, 3, 4, 6
@@ -78,12 +82,16 @@ class GcsLink:
         self.log = log or (lambda m: print(f"spider-autopilot: {m}", file=sys.stderr, flush=True))
         self.mav = mavlink.MAVLink(None, srcSystem=self.sysid, srcComponent=mavlink.MAV_COMP_ID_AUTOPILOT1)
         self.mav.robust_parsing = True
+        self.fast = FastLink(self.sysid, mavlink.MAV_COMP_ID_AUTOPILOT1, STREAM_MESSAGES)
         self.links = [
             self._open("gcs", host, gcs_port or 18570 + instance, gcs_remote),
             self._open("api", host, api_port or 14580 + instance, api_remote or 14540 + instance),
         ]
         self.streams_us = dict(DEFAULT_STREAMS_US)
         self.next_due_us: dict[int, int] = {}
+        self._next_any_due_us = 0
+        self.outbox = bytearray()
+        self._last_flush = 0.0
         self.upload: Upload | None = None
         self.mission_id = 0
         self.last_ack: dict[tuple[int, int, int], int] = {}
@@ -100,13 +108,41 @@ class GcsLink:
         return [lk.sock for lk in self.links]
 
     # ---- sending --------------------------------------------------------------------------------
-    def _send(self, msg, link: Link | None = None) -> None:
+    def _bytes(self, msg) -> bytes:
+        """Frame bytes of a pymavlink message, or the bytes the fast codec already packed."""
+        if isinstance(msg, bytes):
+            return msg
+        self.mav.seq = self.fast.seq
         data = msg.pack(self.mav)
-        for lk in ([link] if link else self.links):
-            try:
-                lk.sock.sendto(data, lk.remote)
-            except OSError:
-                pass        # nobody listening yet: a ground station may come later
+        self.fast.seq = (self.fast.seq + 1) & 0xFF    # one sequence for both packers
+        return data
+
+    def _send(self, msg, link: Link | None = None) -> None:
+        """Broadcast (link None): queued in order with the streams; a reply to one link goes at once,
+        after whatever was queued before it, so every client sees messages in the order they were made."""
+        data = self._bytes(msg)
+        if link is None:
+            self.outbox += data
+            if len(self.outbox) >= OUTBOX_MAX_BYTES:
+                self.flush()
+            return
+        self.flush()
+        self._sendto(link, data)
+
+    def _sendto(self, lk: Link, data: bytes) -> None:
+        try:
+            lk.sock.sendto(data, lk.remote)
+        except OSError:
+            pass        # nobody listening yet: a ground station may come later
+
+    def flush(self) -> None:
+        """Send the queued broadcast frames, one datagram per link (MAVLink allows several frames a datagram)."""
+        if self.outbox:
+            data = bytes(self.outbox)
+            self.outbox.clear()
+            for lk in self.links:
+                self._sendto(lk, data)
+        self._last_flush = time.monotonic()
 
     def statustext(self, text: str, severity: int = mavlink.MAV_SEVERITY_INFO) -> None:
         self._send(self.mav.statustext_encode(severity, text.encode()[:50]))
@@ -142,14 +178,15 @@ class GcsLink:
             return mav.sys_status_encode(sensors, sensors, sensors, 0, 0, -1, -1, 0, 0, 0, 0, 0, 0)
         if msg_id == mavlink.MAVLINK_MSG_ID_SYSTEM_TIME:
             return mav.system_time_encode(0, t)
+        pack = self.fast.pack           # the high-rate streams take the fast codec
         if msg_id == mavlink.MAVLINK_MSG_ID_ATTITUDE:
-            return mav.attitude_encode(t, m[6], m[7], m[8], m[9], m[10], m[11])
+            return pack(mavlink.MAVLink_attitude_message, t, m[6], m[7], m[8], m[9], m[10], m[11])
         if msg_id == mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
-            return mav.local_position_ned_encode(t, m[0], m[1], m[2], m[3], m[4], m[5])
+            return pack(mavlink.MAVLink_local_position_ned_message, t, m[0], m[1], m[2], m[3], m[4], m[5])
         if msg_id == mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED:
             r = st.reference
-            return mav.position_target_local_ned_encode(t, MAV_FRAME_LOCAL_NED, 0b0000_1001_1111_1000,
-                                                        r[0], r[1], -r[2], 0, 0, 0, 0, 0, 0, r[3], 0)
+            return pack(mavlink.MAVLink_position_target_local_ned_message, t, MAV_FRAME_LOCAL_NED,
+                        0b0000_1001_1111_1000, r[0], r[1], -r[2], 0, 0, 0, 0, 0, 0, r[3], 0)
         if msg_id == mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
             lat, lon = local_to_global(m[0], m[1])
             return mav.global_position_int_encode(t, int(lat * 1e7), int(lon * 1e7), int((HOME_ALT_M - m[2]) * 1000),
@@ -202,8 +239,13 @@ class GcsLink:
         """Called after each control step: the streams that are due at this sim time, and events."""
         self.sim_running = True
         t = self.stack.time_us
-        for ev in self.stack.drain_events():
-            self._on_event(ev)
+        if self.stack.events:
+            for ev in self.stack.drain_events():
+                self._on_event(ev)
+        if t < self._next_any_due_us:
+            self._maybe_flush()
+            return
+        batch = []
         for msg_id, interval in self.streams_us.items():
             if interval <= 0:
                 continue
@@ -211,11 +253,24 @@ class GcsLink:
             if t >= due:
                 msg = self._message(msg_id)
                 if msg is not None:
-                    self._send(msg)
+                    batch.append(self._bytes(msg))
                 self.next_due_us[msg_id] = t + interval if t - due >= interval else due + interval
+        if batch:
+            self._send(b"".join(batch))
+        self._maybe_flush()
+
+    def _maybe_flush(self) -> None:
+        # In lockstep a frame takes ~0.1 ms of wall time: sending every frame's few streams on
+        # their own would wake the client a thousand times more than needed. Real time (5 ms a
+        # frame) still flushes every frame.
+        if self.outbox and time.monotonic() - self._last_flush >= OUTBOX_MAX_AGE_S:
+            self.flush()
+        self._next_any_due_us = min((self.next_due_us.get(k, 0) for k, v in self.streams_us.items() if v > 0),
+                                    default=1 << 62)
 
     def on_idle(self) -> None:
         """Without a running simulation, heartbeats still go out once a second (wall clock)."""
+        self.flush()
         now = time.monotonic()
         if now - getattr(self, "_idle_hb", 0.0) >= 1.0:
             self._idle_hb = now
@@ -355,6 +410,7 @@ class GcsLink:
                 return mavlink.MAV_RESULT_UNSUPPORTED
             self.streams_us[msg_id] = DEFAULT_STREAMS_US[msg_id] if interval == 0 else (-1 if interval < 0 else int(interval))
             self.next_due_us[msg_id] = 0
+            self._next_any_due_us = 0
             return ok
         if command == mavlink.MAV_CMD_REQUEST_MESSAGE:
             m = self._message(int(p[0]))

@@ -12,7 +12,12 @@ import time
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
+from spider_link.fastlink import HIL_MESSAGES, FastLink
+
 from ..estimator import GroundTruthEstimator
+
+_ODOMETRY = mavlink.MAVLINK_MSG_ID_ODOMETRY
+_DISTANCE = mavlink.MAVLINK_MSG_ID_DISTANCE_SENSOR
 
 MOTOR_CMD_FULL = 500.0
 
@@ -25,6 +30,7 @@ class HilClient:
         self.sock.setblocking(False)
         self.mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=mavlink.MAV_COMP_ID_AUTOPILOT1)
         self.mav.robust_parsing = True
+        self.fast = FastLink(sysid, mavlink.MAV_COMP_ID_AUTOPILOT1, HIL_MESSAGES)
         self.estimator = GroundTruthEstimator()
         self.log = log
         self.last_wake = 0.0
@@ -48,17 +54,30 @@ class HilClient:
             pass      # the simulator is not up yet
 
     def receive(self) -> list[tuple[int, np.ndarray]]:
-        """Frames that arrived: (t_us, measurement) for each ODOMETRY."""
+        """Frames that arrived: (t_us, measurement) for each ODOMETRY.
+
+        Returns as soon as a datagram held a frame: in lockstep there is never a second one waiting,
+        and not asking again saves a failing recvfrom per frame.
+        """
         frames = []
-        while True:
+        while not frames:
             try:
                 data, addr = self.sock.recvfrom(65536)
             except (BlockingIOError, socket.timeout):
                 return frames
             except OSError:
                 return frames
+            known, rest = self.fast.unpack(data)
+            for msg_id, _, _, msg in known:
+                if msg_id == _ODOMETRY:
+                    frames.append((int(msg.time_usec), self.estimator.on_odometry(msg)))
+                    self.frames += 1
+                elif msg_id == _DISTANCE:
+                    self.sonar_m = msg.current_distance * 0.01
+            if not rest:
+                continue
             try:
-                msgs = self.mav.parse_buffer(data) or []
+                msgs = self.mav.parse_buffer(rest) or []
             except Exception as exc:
                 self.bad_frames += 1
                 self.log(f"unparsable HIL datagram: {exc}")
@@ -74,13 +93,14 @@ class HilClient:
                     self.acks.append(msg)
                 elif kind == "BAD_DATA":
                     self.bad_frames += 1
+        return frames
 
     def send_actuators(self, t_us: int, motor_cmd: np.ndarray) -> None:
         controls = [0.0] * 16
         for i in range(4):
             controls[i] = float(motor_cmd[i]) / MOTOR_CMD_FULL
         armed = mavlink.MAV_MODE_FLAG_SAFETY_ARMED if motor_cmd.any() else 0
-        self._sendto(self.mav.hil_actuator_controls_encode(t_us, controls, armed, 0).pack(self.mav))
+        self._sendto(self.fast.pack(mavlink.MAVLink_hil_actuator_controls_message, t_us, controls, armed, 0))
 
     def send_world_command(self, command: int, params: tuple[float, ...]) -> None:
         p = list(params) + [0.0] * (7 - len(params))

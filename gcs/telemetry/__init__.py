@@ -1,0 +1,1 @@
+"""Ground-side telemetry: capture the Zenoh bus to MCAP, check/recover files, replay them."""
