@@ -1,0 +1,33 @@
+"""Fixtures for tests that start real processes: free instance numbers, a running stack, cleanup."""
+from __future__ import annotations
+
+import os
+import random
+
+import pytest
+
+from gcs.launcher import Stack, StackConfig, free_instance
+
+
+@pytest.fixture
+def instance() -> int:
+    """An instance number whose ports (HIL, GCS, API, Zenoh) are all free right now.
+
+    Starts at a random offset so test runs side by side rarely race for the same one.
+    """
+    return free_instance(start=random.Random(os.getpid()).randrange(10, 60), stop=100)
+
+
+@pytest.fixture
+def make_stack():
+    """Factory: make_stack(instance, **StackConfig fields) -> started Stack; all stopped at teardown."""
+    started: list[Stack] = []
+
+    def make(instance: int, **kw) -> Stack:
+        stack = Stack(StackConfig(instance=instance, **kw))
+        started.append(stack)
+        return stack.start(ready_timeout_s=60.0)
+
+    yield make
+    for s in started:
+        s.stop()
