@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import resource
 import math
 import selectors
 import signal
@@ -53,6 +54,18 @@ def load_param_file(path: str) -> dict[str, float]:
     return values
 
 
+def _fly_frames(frames, stack: FlightStack, gcs: GcsLink, hil: HilClient) -> None:
+    """One control step per frame: update, streams and world commands, then the actuator answer."""
+    for t_us, meas in frames:
+        try:
+            cmd = stack.update(t_us, meas)
+            gcs.on_sim_step()             # forwards world commands before the actuators
+        except Exception as exc:          # keep flying on the last command and say why
+            log(f"error in the control step at t={t_us * 1e-6:.3f} s: {exc!r}")
+            cmd = stack.motor_cmd
+        hil.send_actuators(t_us, cmd)
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="spider-autopilot", description=__doc__)
     ap.add_argument("--instance", "-i", type=int, default=0, help="instance i: HIL 4560+i, system id 1+i")
@@ -65,6 +78,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--api-port", type=int, help="local port of the API link (default 14580+i)")
     ap.add_argument("--gcs-remote", type=int, default=14550, help="ground station port (default 14550)")
     ap.add_argument("--api-remote", type=int, help="API client port (default 14540+i)")
+    ap.add_argument("--spin-us", type=float, default=0.0,
+                    help="lockstep: busy-poll the HIL link this long after each answer (use when on separate cores)")
     ap.add_argument("--zenoh-connect", default=None, help="Zenoh endpoint to publish telemetry to")
     return ap
 
@@ -105,7 +120,14 @@ def main(argv=None) -> int:
     for s in gcs.sockets():
         sel.register(s, selectors.EVENT_READ, "gcs")
     log(f"system {1 + args.instance}, controller {args.controller}, HIL -> udp {hil.sim_addr[0]}:{hil.sim_addr[1]}")
+    spin_s = args.spin_us * 1e-6
+    frames = []
     while running:
+        if frames and spin_s > 0:
+            frames = hil.spin(spin_s)        # the next frame usually comes within ~50 us
+            if frames:
+                _fly_frames(frames, stack, gcs, hil)
+                continue
         ready = sel.select(timeout=0.1)
         if not ready:
             hil.wake()
@@ -120,14 +142,11 @@ def main(argv=None) -> int:
                 hil_ready = True
         if not hil_ready:
             continue
-        for t_us, meas in hil.receive():
-            try:
-                cmd = stack.update(t_us, meas)
-                gcs.on_sim_step()             # forwards world commands before the actuators
-            except Exception as exc:          # keep flying on the last command and say why
-                log(f"error in the control step at t={t_us * 1e-6:.3f} s: {exc!r}")
-                cmd = stack.motor_cmd
-            hil.send_actuators(t_us, cmd)
+        frames = hil.receive()
+        _fly_frames(frames, stack, gcs, hil)
+    ru = resource.getrusage(resource.RUSAGE_SELF)
+    log(f"cpu {ru.ru_utime:.2f} s user, {ru.ru_stime:.2f} s system; "
+        f"{ru.ru_nvcsw} voluntary, {ru.ru_nivcsw} involuntary context switches")
     log(f"exit: {hil.frames} frames, bad HIL frames {hil.bad_frames}, bad GCS frames {gcs.bad_frames}")
     gcs.close()
     hil.close()

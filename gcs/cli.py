@@ -55,14 +55,18 @@ def _add_stack_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--perturb", default=None, help="SITL process perturbation, e.g. thrust=1.3,torque=1.3")
     p.add_argument("--seed", type=int, default=0, help="SITL sensor noise seed")
     p.add_argument("--params", default=None, help="autopilot parameter file (MAVProxy 'param save' format)")
-    p.add_argument("--no-pin", action="store_true", help="do not pin SITL and autopilot to one core in lockstep")
+    p.add_argument("--pin", action="store_true",
+                   help="lockstep: pin SITL and autopilot to one core instead of busy-polling on two")
+    p.add_argument("--spin-us", type=float, default=300.0,
+                   help="lockstep: SITL and autopilot busy-poll this long for each other before blocking")
     p.add_argument("--zenoh-connect", default=None, metavar="ENDPOINT", help="join this Zenoh router")
 
 
 def _stack_config(args):
     from .launcher import StackConfig
     return StackConfig(instance=args.instance, controller=args.controller, realtime=args.realtime, speed=args.speed,
-                       perturb=args.perturb, seed=args.seed, params_file=args.params, pin_cpu=not args.no_pin,
+                       perturb=args.perturb, seed=args.seed, params_file=args.params, pin_cpu=args.pin,
+                       spin_us=args.spin_us,
                        zenoh_connect=args.zenoh_connect)
 
 

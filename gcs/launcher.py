@@ -5,8 +5,10 @@ Ports of instance i (DESIGN.md): HIL 4560+i (SITL), GCS link 18570+i -> 14550, A
 short-lived listener that is closed again once the vehicle's heartbeat says it has sensor data
 (MAV_STATE_STANDBY), so the user's MAVSDK or script can bind it afterwards.
 
-In lockstep the two processes alternate; pinning both to one core avoids the cross-core wake-up
-(~35 us a frame here), so by default they share core (i mod ncpu) in lockstep.
+In lockstep the two processes alternate, and waking a blocked process on the other core costs
+~35 us here. By default each busy-polls for the other's answer for up to 300 us before blocking
+(measured: square flight 47-56x real time); `pin_cpu` instead puts both on core (i mod ncpu)
+without polling (36-40x), which leaves the other core free.
 """
 from __future__ import annotations
 
@@ -74,7 +76,8 @@ class StackConfig:
     params_file: str | None = None
     sitl_args: list[str] = field(default_factory=list)
     autopilot_args: list[str] = field(default_factory=list)
-    pin_cpu: bool = True
+    pin_cpu: bool = False         # lockstep: both processes on one core, no busy-polling
+    spin_us: float = 300.0        # lockstep on separate cores: busy-poll this long before blocking
     zenoh_connect: str | None = None
 
 
@@ -92,7 +95,8 @@ class Stack:
 
     def start(self, ready_timeout_s: float = 30.0) -> "Stack":
         c = self.config
-        cpu = (c.instance % os.cpu_count()) if (c.pin_cpu and not c.realtime) else None
+        lockstep = not c.realtime
+        cpu = (c.instance % os.cpu_count()) if (c.pin_cpu and lockstep) else None
         sitl = [sys.executable, "-m", "sitl", "--instance", str(c.instance), "--seed", str(c.seed)]
         sitl += ["--realtime"] if c.realtime else (["--speed", str(c.speed)] if c.speed else [])
         if c.perturb:
@@ -103,6 +107,9 @@ class Stack:
         if c.zenoh_connect:
             sitl += ["--zenoh-connect", c.zenoh_connect]
             ap += ["--zenoh-connect", c.zenoh_connect]
+        if lockstep and cpu is None and c.spin_us > 0:
+            sitl += ["--spin-us", str(c.spin_us)]
+            ap += ["--spin-us", str(c.spin_us)]
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         try:
             for name, cmd in (("spider-sitl", sitl + c.sitl_args), ("spider-autopilot", ap + c.autopilot_args)):

@@ -9,11 +9,14 @@ import os
 os.environ.setdefault("MAVLINK20", "1")       # before pymavlink: MAVLink 2 framing
 
 import math  # noqa: E402
+import select  # noqa: E402
+import struct  # noqa: E402
 import time  # noqa: E402
 
 from pymavlink import mavutil  # noqa: E402
 
 from autopilot.mission_item import MissionItem  # noqa: E402
+from spider_link.fastlink import STREAM_MESSAGES, FastLink  # noqa: E402
 
 mavlink = mavutil.mavlink
 GCS_SYSID = 255
@@ -42,8 +45,13 @@ class VehicleClient:
         self.url = url
         self.conn = mavutil.mavlink_connection(url, source_system=GCS_SYSID, source_component=GCS_COMPID,
                                                dialect="common")
-        if tlog:
-            self.conn.setup_logfile(tlog)          # MAVLink .tlog, as MAVProxy and QGC write
+        # MAVLink .tlog as MAVProxy and QGroundControl write it: each frame, received or sent,
+        # preceded by its wall-clock time in microseconds (big-endian uint64).
+        self.tlog = open(tlog, "wb") if tlog else None
+        if self.tlog:
+            self.conn.mav.set_send_callback(self._log_sent)
+        self.fast = FastLink(GCS_SYSID, GCS_COMPID, STREAM_MESSAGES)
+        self.pending: list = []
         self.handlers = []                   # callables(msg) fed by every received message
         self.texts: list[str] = []
         self.heartbeat = None
@@ -53,6 +61,11 @@ class VehicleClient:
 
     def close(self) -> None:
         self.conn.close()
+        if self.tlog:
+            self.tlog.close()
+
+    def _log_sent(self, msg, *args) -> None:
+        self.tlog.write(struct.pack(">Q", int(time.time() * 1e6)) + msg.get_msgbuf())
 
     # ---- receiving ------------------------------------------------------------------------------
     def _dispatch(self, msg) -> None:
@@ -65,12 +78,43 @@ class VehicleClient:
             h(msg)
 
     def pump(self, timeout_s: float = 0.05):
-        """Receive one message (or None after timeout_s) and hand it to the handlers."""
-        msg = self.conn.recv_match(blocking=True, timeout=timeout_s)
-        if msg is not None and msg.get_type() != "BAD_DATA":
+        """Receive one message (or None after timeout_s) and hand it to the handlers.
+
+        The high-rate streams (LOCAL_POSITION_NED, POSITION_TARGET_LOCAL_NED, ATTITUDE) are decoded
+        by the fast codec; everything else by pymavlink. A datagram may hold several frames.
+        """
+        if not self.pending:
+            self._read(timeout_s)
+        while self.pending:
+            msg = self.pending.pop(0)
+            if msg.get_type() == "BAD_DATA":
+                continue
+            self.conn.messages[msg.get_type()] = msg
             self._dispatch(msg)
             return msg
         return None
+
+    def _read(self, timeout_s: float) -> None:
+        port = getattr(self.conn, "port", None)
+        if port is None:                       # not a UDP link: let mavutil do it all
+            msg = self.conn.recv_match(blocking=True, timeout=timeout_s)
+            if msg is not None:
+                self.pending.append(msg)
+            return
+        if not select.select([port], [], [], timeout_s)[0]:
+            return
+        data = self.conn.recv()                # keeps mavutil's idea of the peer address
+        if not data:
+            return
+        if self.tlog:
+            self.tlog.write(struct.pack(">Q", int(time.time() * 1e6)) + data)
+        known, rest = self.fast.unpack(data)
+        msgs = [rec for _, _, _, rec in known]
+        if rest:
+            msgs += self.conn.mav.parse_buffer(rest) or []
+            if known:                          # keep the datagram's order for the rare mixed case
+                msgs.sort(key=lambda m: 0)
+        self.pending.extend(msgs)
 
     def wait_for(self, predicate, timeout_s: float, what: str):
         deadline = time.monotonic() + timeout_s

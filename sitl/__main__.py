@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import resource
 import signal
 import sys
 
@@ -50,6 +51,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--noise", action="store_true", help="enable the default sensor noise and bias")
     ap.add_argument("--motor-tau", type=float, default=0.0, help="first-order motor lag [s] (0 = the paper's model)")
     ap.add_argument("--no-sonar", action="store_true", help="do not send DISTANCE_SENSOR")
+    ap.add_argument("--spin-us", type=float, default=0.0,
+                    help="lockstep: busy-poll this long for the answer before blocking (use when on separate cores)")
     ap.add_argument("--duration", type=float, default=0.0, help="stop after this much sim time [s] (0 = run until stopped)")
     ap.add_argument("--zenoh-connect", default=None, help="Zenoh endpoint to publish telemetry to")
     return ap
@@ -69,7 +72,8 @@ def main(argv=None) -> int:
     try:
         server = HilServer(vehicle, Sensors(noise, args.seed), port, control_dt_us, lockstep=not args.realtime,
                            speed=args.speed, stall_warn_s=args.stall_warn, stall_timeout_s=args.stall_timeout,
-                           sonar=not args.no_sonar, duration_s=args.duration)
+                           sonar=not args.no_sonar, duration_s=args.duration,
+                           spin_s=args.spin_us * 1e-6)
     except OSError as exc:
         print(f"spider-sitl: cannot bind udp 127.0.0.1:{port}: {exc}", file=sys.stderr)
         return 1
@@ -89,6 +93,9 @@ def main(argv=None) -> int:
     span = (stats.last_frame_wall or 0) - (stats.first_frame_wall or 0)
     sim_s = vehicle.time_us * 1e-6
     rtf = sim_s / span if span > 0 else float("nan")
+    ru = resource.getrusage(resource.RUSAGE_SELF)
+    server.log(f"cpu {ru.ru_utime:.2f} s user, {ru.ru_stime:.2f} s system; "
+               f"{ru.ru_nvcsw} voluntary, {ru.ru_nivcsw} involuntary context switches")
     server.log(f"exit: {stats.frames} frames, sim {sim_s:.3f} s in {span:.3f} s wall ({rtf:.1f}x real time), "
                f"missed {stats.missed}, stalls {stats.stalls}, bad frames {stats.bad_frames}, commands {stats.commands}")
     return code

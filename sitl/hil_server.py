@@ -69,7 +69,7 @@ class HilServer:
     def __init__(self, vehicle: Vehicle, sensors: Sensors, port: int, control_dt_us: int = 5000,
                  lockstep: bool = True, speed: float = 0.0, stall_warn_s: float = 1.0,
                  stall_timeout_s: float = 0.0, sonar: bool = True, duration_s: float = 0.0,
-                 host: str = "127.0.0.1", log=None):
+                 host: str = "127.0.0.1", log=None, spin_s: float = 0.0):
         if control_dt_us % vehicle.physics_dt_us:
             raise ValueError("control period must be a multiple of the physics step")
         self.vehicle = vehicle
@@ -77,6 +77,7 @@ class HilServer:
         self.control_dt_us = control_dt_us
         self.n_sub = control_dt_us // vehicle.physics_dt_us
         self.lockstep = lockstep
+        self.spin_s = spin_s
         self.speed = speed
         self.stall_warn_s = stall_warn_s
         self.stall_timeout_s = stall_timeout_s
@@ -104,6 +105,9 @@ class HilServer:
             return
         except OSError:
             return                    # ICMP port unreachable from a peer that went away
+        self._handle(data, addr)
+
+    def _handle(self, data: bytes, addr) -> None:
         if self.peer is None:
             self.peer = addr
             self.log(f"peer {addr[0]}:{addr[1]} connected")
@@ -133,12 +137,12 @@ class HilServer:
             self.log(f"{text} (bad frames so far: {self.stats.bad_frames})")
 
     def _on_actuators(self, msg, addr) -> None:
-        controls = np.array(msg.controls[:4], dtype=float)
-        if not np.all(np.isfinite(controls)) or np.any(controls < 0.0) or np.any(controls > 1.0):
-            self._bad(f"HIL_ACTUATOR_CONTROLS out of [0, 1]: {controls.tolist()} (ignored)")
-            return
+        c = msg.controls
+        if not (0.0 <= c[0] <= 1.0 and 0.0 <= c[1] <= 1.0 and 0.0 <= c[2] <= 1.0 and 0.0 <= c[3] <= 1.0):
+            self._bad(f"HIL_ACTUATOR_CONTROLS out of [0, 1] or NaN: {list(c[:4])} (ignored)")
+            return                     # (NaN fails every comparison)
         self.peer = addr
-        self.motor_cmd = controls * 500.0
+        self.motor_cmd = np.array((c[0] * 500.0, c[1] * 500.0, c[2] * 500.0, c[3] * 500.0))
         self._got_actuators_for = int(msg.time_usec)
 
     def _on_command(self, msg, addr) -> None:
@@ -212,7 +216,27 @@ class HilServer:
             self.vehicle.step(self.motor_cmd, self.n_sub)
         return self.stats
 
+    def _spin(self, t_us: int) -> None:
+        """Busy-poll for the answer for up to spin_s: on separate cores this skips the ~35 us
+        wake-up of a blocked process (costs a core while the peer computes)."""
+        end = time.perf_counter() + self.spin_s
+        sock = self.sock
+        sock.setblocking(False)
+        try:
+            while self._got_actuators_for != t_us and time.perf_counter() < end:
+                try:
+                    data, addr = sock.recvfrom(65536)
+                except (BlockingIOError, InterruptedError):
+                    continue
+                except OSError:
+                    return
+                self._handle(data, addr)
+        finally:
+            sock.setblocking(True)
+
     def _wait_lockstep(self, t_us: int) -> None:
+        if self.spin_s > 0:
+            self._spin(t_us)
         start = time.monotonic()
         warned_at = 0.0
         while self.running and self._got_actuators_for != t_us:

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .rigid_body import commanded_rotor_speed, derivatives, initial_state, integrate
+from .rigid_body import initial_state, integrate
 from .vehicle_params import Perturbation, VehicleParams
 
 NEVER_US = np.iinfo(np.int64).max
@@ -60,7 +60,9 @@ class Vehicle:
         self.time_us = 0
         self.motor_cmd = np.zeros(4)
         self.disturbance: ForceDisturbance | None = None
+        self._accel_ned = np.zeros(3)
         self.set_perturbation(perturbation or Perturbation())
+        self.step(self.motor_cmd, 0)          # acceleration of the initial state
 
     def set_perturbation(self, perturbation: Perturbation) -> None:
         perturbation.validate()
@@ -85,14 +87,11 @@ class Vehicle:
         else:
             force, start, end = np.array(d.force_n), d.start_us, d.end_us
         self.state = integrate(self.state, self.motor_cmd, self._packed, self.time_us, n_steps,
-                               self.physics_dt_us, force, start, end)
+                               self.physics_dt_us, force, start, end, self._accel_ned)
         self.time_us += n_steps * self.physics_dt_us
         return self.state
 
     def acceleration_ned(self) -> np.ndarray:
-        """NED acceleration [m/s^2] of the current state under the held motor commands and force."""
-        w = commanded_rotor_speed(self.motor_cmd)
-        x = self.state.copy()
-        if self._packed[8] <= 0.0:   # no motor lag: rotor speeds follow the command
-            x[12:16] = w
-        return derivatives(x, w, self._packed, self.applied_force_n())[3:6]
+        """NED acceleration [m/s^2] at the current state, as the last step left it (with the ground's
+        normal force: zero at rest on the ground)."""
+        return self._accel_ned

@@ -23,6 +23,19 @@ _HEADER = struct.Struct("<BBBBBBBHB")      # magic, len, incompat, compat, seq, 
 MAGIC_V2 = 0xFD
 
 
+def _record_type(cls):
+    """A namedtuple of the message's fields that also answers pymavlink's get_type/get_src* calls."""
+    base = namedtuple(cls.msgname.title().replace("_", ""), cls.fieldnames)
+    name = cls.msgname
+    return type(base.__name__, (base,), {
+        # no __slots__: the instance __dict__ holds the source ids (tuples take no extra slots)
+        "get_type": lambda self: name,
+        "get_srcSystem": lambda self: self._src_system,
+        "get_srcComponent": lambda self: self._src_component,
+        "get_msgId": lambda self: cls.id,
+    })
+
+
 class _Spec:
     __slots__ = ("msg_id", "crc_extra", "struct", "size", "record", "pack_plan", "unpack_plan")
 
@@ -31,7 +44,7 @@ class _Spec:
         self.crc_extra = cls.crc_extra
         self.struct = cls.unpacker                       # "<Q3f4f..." with arrays expanded
         self.size = self.struct.size
-        self.record = namedtuple(cls.msgname.title().replace("_", ""), cls.fieldnames)
+        self.record = _record_type(cls)
         # pymavlink lists array_lengths in wire (ordered_fieldnames) order
         lengths = {name: cls.array_lengths[k] for k, name in enumerate(cls.ordered_fieldnames)}
         self.pack_plan = [(cls.fieldnames.index(name), lengths[name]) for name in cls.ordered_fieldnames]
@@ -75,7 +88,8 @@ class FastLink:
         return body + struct.pack("<H", crc)
 
     def unpack(self, data: bytes):
-        """Split a datagram: (known, rest). known = [(msg_id, sysid, compid, record)] for fast messages;
+        """Split a datagram: (known, rest). known = [(msg_id, sysid, compid, record)] for fast messages
+        (a record reads like a pymavlink message: fields as attributes, get_type(), get_srcSystem());
         rest = the bytes of every other frame (for pymavlink), in order."""
         known = []
         rest = bytearray()
@@ -108,7 +122,10 @@ class FastLink:
                 payload = payload + bytes(spec.size - plen)
             flat = spec.struct.unpack(payload[:spec.size])
             values = [flat[pos] if cnt == 0 else flat[pos:pos + cnt] for pos, cnt in spec.unpack_plan]
-            known.append((mid, data[i + 5], data[i + 6], spec.record(*values)))
+            rec = spec.record(*values)
+            rec._src_system = data[i + 5]
+            rec._src_component = data[i + 6]
+            known.append((mid, rec._src_system, rec._src_component, rec))
             i = end
         return known, bytes(rest)
 

@@ -20,6 +20,7 @@ _ODOMETRY = mavlink.MAVLINK_MSG_ID_ODOMETRY
 _DISTANCE = mavlink.MAVLINK_MSG_ID_DISTANCE_SENSOR
 
 MOTOR_CMD_FULL = 500.0
+_ZEROS12 = [0.0] * 12
 
 
 class HilClient:
@@ -95,11 +96,19 @@ class HilClient:
                     self.bad_frames += 1
         return frames
 
+    def spin(self, duration_s: float) -> list[tuple[int, np.ndarray]]:
+        """Busy-poll for a frame for up to duration_s (the socket is non-blocking)."""
+        end = time.perf_counter() + duration_s
+        while time.perf_counter() < end:
+            frames = self.receive()
+            if frames:
+                return frames
+        return []
+
     def send_actuators(self, t_us: int, motor_cmd: np.ndarray) -> None:
-        controls = [0.0] * 16
-        for i in range(4):
-            controls[i] = float(motor_cmd[i]) / MOTOR_CMD_FULL
-        armed = mavlink.MAV_MODE_FLAG_SAFETY_ARMED if motor_cmd.any() else 0
+        c = motor_cmd.tolist()
+        controls = [c[0] / MOTOR_CMD_FULL, c[1] / MOTOR_CMD_FULL, c[2] / MOTOR_CMD_FULL, c[3] / MOTOR_CMD_FULL] + _ZEROS12
+        armed = mavlink.MAV_MODE_FLAG_SAFETY_ARMED if c[0] or c[1] or c[2] or c[3] else 0
         self._sendto(self.fast.pack(mavlink.MAVLink_hil_actuator_controls_message, t_us, controls, armed, 0))
 
     def send_world_command(self, command: int, params: tuple[float, ...]) -> None:
