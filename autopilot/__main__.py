@@ -54,11 +54,15 @@ def load_param_file(path: str) -> dict[str, float]:
     return values
 
 
-def _fly_frames(frames, stack: FlightStack, gcs: GcsLink, hil: HilClient) -> None:
-    """One control step per frame: update, streams and world commands, then the actuator answer."""
+def _fly_frames(frames, stack: FlightStack, gcs: GcsLink, hil: HilClient, tel=None) -> None:
+    """One control step per frame: update, telemetry, streams and world commands, then the actuators."""
     for t_us, meas in frames:
         try:
             cmd = stack.update(t_us, meas)
+            if tel:
+                tel.control(t_us, stack)
+                if stack.events:
+                    tel.commander_events(t_us, stack)
             gcs.on_sim_step()             # forwards world commands before the actuators
         except Exception as exc:          # keep flying on the last command and say why
             log(f"error in the control step at t={t_us * 1e-6:.3f} s: {exc!r}")
@@ -80,7 +84,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--api-remote", type=int, help="API client port (default 14540+i)")
     ap.add_argument("--spin-us", type=float, default=0.0,
                     help="lockstep: busy-poll the HIL link this long after each answer (use when on separate cores)")
-    ap.add_argument("--zenoh-connect", default=None, help="Zenoh endpoint to publish telemetry to")
+    ap.add_argument("--zenoh-connect", default=None, metavar="ENDPOINT",
+                    help="publish telemetry to the Zenoh router at ENDPOINT (e.g. tcp/127.0.0.1:7447); off if not given")
     return ap
 
 
@@ -108,6 +113,17 @@ def main(argv=None) -> int:
     except OSError as exc:
         log(f"cannot bind the GCS link: {exc}")
         return 1
+    tel = None
+    if args.zenoh_connect:
+        from spider_bus.router import BusUnavailable
+        from .telemetry import AutopilotTelemetry
+        try:
+            tel = AutopilotTelemetry(args.instance, args.zenoh_connect)
+        except BusUnavailable as exc:
+            log(f"telemetry: {exc}")
+            gcs.close()
+            hil.close()
+            return 2
     running = True
 
     def stop(signum, frame):
@@ -126,7 +142,7 @@ def main(argv=None) -> int:
         if frames and spin_s > 0:
             frames = hil.spin(spin_s)        # the next frame usually comes within ~50 us
             if frames:
-                _fly_frames(frames, stack, gcs, hil)
+                _fly_frames(frames, stack, gcs, hil, tel)
                 continue
         ready = sel.select(timeout=0.1)
         if not ready:
@@ -143,13 +159,15 @@ def main(argv=None) -> int:
         if not hil_ready:
             continue
         frames = hil.receive()
-        _fly_frames(frames, stack, gcs, hil)
+        _fly_frames(frames, stack, gcs, hil, tel)
     ru = resource.getrusage(resource.RUSAGE_SELF)
     log(f"cpu {ru.ru_utime:.2f} s user, {ru.ru_stime:.2f} s system; "
         f"{ru.ru_nvcsw} voluntary, {ru.ru_nivcsw} involuntary context switches")
     log(f"exit: {hil.frames} frames, bad HIL frames {hil.bad_frames}, bad GCS frames {gcs.bad_frames}")
     gcs.close()
     hil.close()
+    if tel:
+        tel.close()
     return 0
 
 

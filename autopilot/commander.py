@@ -27,7 +27,11 @@ import numpy as np
 from . import cascade
 from .mission import MissionExecutor, WorldCommand
 from .mission_item import MAV_FRAME_LOCAL_NED, NAV_LAND, NAV_TAKEOFF, MissionItem
-from .params import ParamStore
+from .control.laws import CS_BLOCK, CS_E, CS_EDOT, CS_INT, CS_KA, CS_OUT, CS_SAT
+from .params import (
+    AXES, AXIS_BLOCK, AXIS_SUFFIXES, LAW_MASMC, LAW_PID, LAW_SMC, P, PID_ILIM, PID_KD, PID_KI, PID_KP,
+    SMC_EPS, SMC_ETA, SMC_IBAND, SMC_ILIM, SMC_KD, SMC_KI, SMC_KP, SMC_PHI, ParamStore,
+)
 
 MOTOR_IDLE_CMD = 10.0
 ON_GROUND_ALT_M = 0.02
@@ -51,14 +55,72 @@ def px4_custom_mode(state: State) -> int:
     return (PX4_MAIN_AUTO << 16) | (PX4_SUB[state] << 24)
 
 
+REFUSED_KINDS = ("temporarily_rejected", "denied", "failed")
+
+
 class Refused(Exception):
-    """A command the commander will not carry out now; the message says why (for COMMAND_ACK/STATUSTEXT)."""
+    """A command the commander will not carry out now; the message says why (for COMMAND_ACK/STATUSTEXT).
+
+    `kind` says which kind of refusal it is (the GCS link maps it onto MAV_RESULT):
+    "temporarily_rejected" - fine, but not yet: retrying later will work (no sensor data yet);
+    "denied" - a parameter is invalid (retrying the same command will not work);
+    "failed" - not possible in this state; something must change first (arm, upload a mission, land).
+    """
+
+    def __init__(self, message: str, kind: str = "failed"):
+        if kind not in REFUSED_KINDS:
+            raise ValueError(f"unknown refusal kind {kind!r}")
+        super().__init__(message)
+        self.kind = kind
 
 
 @dataclass(frozen=True)
 class Event:
     kind: str          # "state", "armed", "reached", "world", "mission_current", "text"
     value: object
+
+
+_AXIS_LAW_PARAM = ("POS_CTRL", "POS_CTRL", "ALT_CTRL", "ATT_CTRL", "ATT_CTRL", "ATT_CTRL")   # per axis, AXES order
+_LAW_OF_PREFIX = {"PID": LAW_PID, "SMC": LAW_SMC, "MASMC": LAW_MASMC}
+# gain name -> (axis, law whose gain it is); MASMC also uses the SMC_ gains of its axis
+_GAIN_OWNER = {f"{sfx.split('_', 1)[0]}_{axis_name}_{sfx.split('_', 1)[1]}": (axis, _LAW_OF_PREFIX[sfx.split('_', 1)[0]])
+               for axis, axis_name in enumerate(AXES) for sfx in AXIS_SUFFIXES}
+
+
+def _solve_surface(r: float, k: float, eta: float, phi: float) -> float:
+    """The s with k sw(s) + eta s = r (sw = sat(s/phi), or sgn(s) when phi = 0); the nearest s when none exists."""
+    if phi > 0.0:
+        slope = k / phi + eta
+        if slope > 0.0 and abs(r) <= slope * phi:
+            return r / slope
+        if eta > 0.0:
+            return (r - math.copysign(k, r)) / eta
+        return math.copysign(phi, r)
+    if abs(r) <= k or eta <= 0.0:
+        return 0.0
+    return (r - math.copysign(k, r)) / eta
+
+
+def _bumpless_integrator(law: int, g: np.ndarray, gbase: int, cs: np.ndarray, base: int) -> None:
+    """Re-initialise one axis's integrator so that `law` with gains g reproduces the axis's last command
+    (FlightStack.set_param gives the formulas)."""
+    a, e, e_dot = cs[base + CS_OUT], cs[base + CS_E], cs[base + CS_EDOT]
+    if law == LAW_PID:
+        ki, lim = g[gbase + PID_KI], g[gbase + PID_ILIM]
+        if ki <= 0.0:
+            return
+        integral = (a - g[gbase + PID_KP] * e - g[gbase + PID_KD] * e_dot) / ki
+    else:
+        kp, ki, kd = g[gbase + SMC_KP], g[gbase + SMC_KI], g[gbase + SMC_KD]
+        lim = g[gbase + SMC_ILIM]
+        if ki <= 0.0:
+            return
+        winding = cs[base + CS_SAT] * e > 0.0
+        i_dot = e if (abs(e) < g[gbase + SMC_IBAND] and not winding) else 0.0
+        k_sw = cs[base + CS_KA] if law == LAW_MASMC else g[gbase + SMC_EPS]
+        s = _solve_surface(kd * a - kp * e_dot - ki * i_dot, k_sw, g[gbase + SMC_ETA], g[gbase + SMC_PHI])
+        integral = (s - kp * e - kd * e_dot) / ki
+    cs[base + CS_INT] = min(max(integral, -lim), lim)
 
 
 def _single_item(command: int, z: float = math.nan) -> MissionItem:
@@ -84,15 +146,17 @@ class FlightStack:
         self.time_us = 0
         self.disarm_at_us: int | None = None
         self.events: list[Event] = []
+        self.current_item = 0                 # where a mission start begins (MISSION_SET_CURRENT, pause)
 
     # ---- commands (each raises Refused with a reason) -------------------------------------------
     def arm(self) -> None:
+        """Arming checks: sensor data has arrived and the vehicle rests on the ground (both clear by waiting)."""
         if self.state != State.DISARMED:
             return
         if self.measurement is None:
-            raise Refused("arming refused: no sensor data from the simulator yet")
+            raise Refused("arming refused: no sensor data from the simulator yet", "temporarily_rejected")
         if not self._on_ground():
-            raise Refused("arming refused: vehicle is not on the ground")
+            raise Refused("arming refused: vehicle is not at rest on the ground", "temporarily_rejected")
         self._set_state(State.ARMED)
         self.events.append(Event("armed", True))
 
@@ -106,7 +170,7 @@ class FlightStack:
 
     def takeoff(self, altitude_m: float) -> None:
         if not (math.isfinite(altitude_m) and 0.1 <= altitude_m <= 100.0):
-            raise Refused(f"takeoff altitude {altitude_m!r} m outside [0.1, 100]")
+            raise Refused(f"takeoff altitude {altitude_m!r} m outside [0.1, 100]", "denied")
         self._require_armed()
         self._run(State.TAKEOFF, MissionExecutor([_single_item(NAV_TAKEOFF, -altitude_m)]))
 
@@ -117,18 +181,26 @@ class FlightStack:
         self._run(State.LAND, MissionExecutor([_single_item(NAV_LAND)]))
 
     def hold(self) -> None:
+        """Hold the current reference; a mission paused here resumes at its current item."""
         self._require_armed()
         if self.state in (State.ARMED, State.HOLD):
             return
+        ex = self.mission_executor
+        if self.state == State.MISSION and ex is not None and not ex.finished:
+            self.current_item = ex.current_seq
         self.executor = None
         self._set_state(State.HOLD)
 
-    def start_mission(self, first: int = 0) -> None:
+    def start_mission(self, first: int | None = None) -> None:
+        """Fly the uploaded mission from item `first` (None: the current item, 0 unless set or paused)."""
         self._require_armed()
         if not self.mission:
             raise Refused("mission start refused: no mission uploaded")
+        if first is None:
+            first = self.current_item
         if not 0 <= first < len(self.mission):
-            raise Refused(f"mission start refused: item {first} not in 0..{len(self.mission) - 1}")
+            raise Refused(f"mission start refused: item {first} not in 0..{len(self.mission) - 1}", "denied")
+        self.current_item = first
         executor = MissionExecutor(list(self.mission))
         self.mission_executor = executor
         self._run(State.MISSION, executor, first)
@@ -139,19 +211,50 @@ class FlightStack:
             raise Refused("mission upload refused while the mission is running")
         self.mission = list(items)
         self.mission_executor = None
+        self.current_item = 0
+
+    def set_current_item(self, seq: int) -> None:
+        """MISSION_SET_CURRENT: a running mission continues at item seq (its reference steps there at the next
+        control step); otherwise the next mission start begins there."""
+        if not self.mission:
+            raise Refused("set current item refused: no mission uploaded")
+        if not 0 <= seq < len(self.mission):
+            raise Refused(f"set current item refused: item {seq} not in 0..{len(self.mission) - 1}", "denied")
+        self.current_item = seq
+        if self.state == State.MISSION and self.executor is not None and self.executor is self.mission_executor:
+            self.executor.start(seq)
+            self.events.append(Event("mission_current", seq))
 
     def set_param(self, name: str, value: float) -> float:
-        """Set a parameter in flight; the cascade reads it at the next control step.
+        """Set a parameter in flight; the cascade reads it at the next control step, bumplessly.
 
-        A law switch (POS/ALT/ATT_CTRL) keeps each axis's integral and restarts MASMC's K_a at its
-        threshold K_m, so the new law starts from the same integral state (no reset transient).
+        Bumpless transfer: when an axis's law (POS/ALT/ATT_CTRL) or one of the gains of its active law changes
+        while flying, the axis's integrator is re-initialised so that the new law, evaluated at the axis's last
+        error e and error rate e_dot, returns the acceleration command a it gave last (laws.py, CS_OUT):
+            PID:        I = (a - KP e - KD e_dot) / KI
+            SMC, MASMC: s solves  k sw(s) + ETA s = KD a - KP e_dot - KI i_dot  (the left side grows with s),
+                        I = (s - KP e - KD e_dot) / KI,  k = EPS (SMC) or K_a (MASMC), i_dot as the law has it
+        so the command continues from where it was (it then moves only as e and e_dot move, O(dt) a step) and
+        u1..u4, which the cascade computes from the commands through the nominal model, have no jump either.
+        A law switched to MASMC starts K_a at its threshold K_m = SMC_<A>_EPS (eq. 47's start); an axis whose
+        law did not change keeps its K_a. Limits: the integrator stays clamped to +-ILIM and a law with KI = 0
+        has no integrator to absorb the difference, so there the jump is only reduced as far as the clamp
+        allows (or not at all). Model constants (MDL_*) and limits change the model inversion, not the laws'
+        commands: they act at the next step as given.
         """
+        old_laws = [int(self.params.values[P[law_param]]) for law_param in _AXIS_LAW_PARAM]
         value = self.params.set(name, value)
-        if name.endswith("_CTRL"):
-            from .control.laws import CS_BLOCK, CS_KA
-            from .params import AXIS_BLOCK, SMC_EPS
-            for axis in range(cascade.N_AXES):
-                self.cs[axis * CS_BLOCK + CS_KA] = self.params.values[axis * AXIS_BLOCK + SMC_EPS]
+        flying = self.state not in (State.DISARMED, State.ARMED) and self.measurement is not None
+        g = self.params.values
+        for axis in range(cascade.N_AXES):
+            law = int(g[P[_AXIS_LAW_PARAM[axis]]])
+            base = axis * CS_BLOCK
+            switched = law != old_laws[axis]
+            if switched and law == LAW_MASMC:
+                self.cs[base + CS_KA] = g[axis * AXIS_BLOCK + SMC_EPS]
+            own_gain = _GAIN_OWNER.get(name) in ((axis, law), (axis, LAW_SMC if law == LAW_MASMC else None))
+            if flying and (switched or own_gain):
+                _bumpless_integrator(law, g, axis * AXIS_BLOCK, self.cs, base)
         return value
 
     # ---- the control step -----------------------------------------------------------------------
@@ -195,6 +298,8 @@ class FlightStack:
         ex.world_commands.clear()
         if ex.finished:
             self.executor = None
+            if ex is self.mission_executor:
+                self.current_item = 0          # a new start flies the mission from the beginning
             if ex.landed_by_mission:
                 self._touchdown()
             else:

@@ -59,14 +59,16 @@ def _add_stack_options(p: argparse.ArgumentParser) -> None:
                    help="lockstep: pin SITL and autopilot to one core instead of busy-polling on two")
     p.add_argument("--spin-us", type=float, default=300.0,
                    help="lockstep: SITL and autopilot busy-poll this long for each other before blocking")
-    p.add_argument("--zenoh-connect", default=None, metavar="ENDPOINT", help="join this Zenoh router")
+    p.add_argument("--zenoh-connect", default=None, metavar="ENDPOINT",
+                   help="join this Zenoh router (e.g. a zenohd) instead of embedding one on tcp/127.0.0.1:7447+i")
+    p.add_argument("--no-telemetry", action="store_true", help="no Zenoh telemetry (no router, no capture)")
 
 
 def _stack_config(args):
     from .launcher import StackConfig
     return StackConfig(instance=args.instance, controller=args.controller, realtime=args.realtime, speed=args.speed,
                        perturb=args.perturb, seed=args.seed, params_file=args.params, pin_cpu=args.pin,
-                       spin_us=args.spin_us,
+                       spin_us=args.spin_us, telemetry=not args.no_telemetry,
                        zenoh_connect=args.zenoh_connect)
 
 
@@ -103,7 +105,10 @@ def _add_fly(sub) -> None:
     p.add_argument("--disturb", action="append", default=[], metavar="AT,FX,FY,FZ,DUR",
                    help="force disturbance at AT s after mission start: FX FY FZ N (NED) for DUR s")
     p.add_argument("--timeout", type=float, default=600.0, help="wall-clock limit for the whole flight [s]")
-    p.add_argument("--tlog", default=None, help="record the GCS link as a MAVLink .tlog")
+    p.add_argument("--log", default=None, metavar="FILE.mcap",
+                   help="capture the Zenoh telemetry here (default logs/<mission>-<controller>-i<I>.mcap; "
+                        "the GCS link goes to the same name with .tlog)")
+    p.add_argument("--no-log", action="store_true", help="no capture and no .tlog")
     p.set_defaults(func=_cmd_fly)
 
 
@@ -120,12 +125,26 @@ def _cmd_fly(args) -> int:
     except (MissionFileError, ValueError, OSError) as exc:
         print(f"spider-gcs fly: {exc}", file=sys.stderr)
         return 2
+    from pathlib import Path
+    log_path = None if args.no_log else Path(args.log or f"logs/{Path(args.file).stem}-{args.controller}-i{args.instance}.mcap")
+    capture = None
+
+    def start_capture(endpoint):
+        nonlocal capture
+        from .telemetry.capture import Capture
+        capture = Capture(log_path, keys=f"spider/{args.instance}/**", connect=endpoint)
+
     stack = None
     try:
+        if log_path:
+            log_path.parent.mkdir(parents=True, exist_ok=True)
         if args.connect is None:
-            stack = Stack(_stack_config(args)).start()
+            config = _stack_config(args)
+            stack = Stack(config, on_bus=start_capture if (log_path and config.telemetry) else None).start()
+        elif log_path and not args.no_telemetry and args.zenoh_connect:
+            start_capture(args.zenoh_connect)
         url = args.connect or f"udpin:127.0.0.1:{ports(args.instance)['api']}"
-        client = VehicleClient(url, tlog=args.tlog)
+        client = VehicleClient(url, tlog=str(log_path.with_suffix(".tlog")) if log_path else None)
 
         def progress(seq, total):
             print(f"  item {seq + 1}/{total} reached", file=sys.stderr, flush=True)
@@ -141,6 +160,14 @@ def _cmd_fly(args) -> int:
     finally:
         if stack is not None:
             stack.stop()
+        report = None
+        if capture:
+            capture.wait_idle(idle_s=0.3, timeout_s=10.0)     # what is still in flight on the bus
+            report = capture.finish()
+        if stack is not None:
+            stack.close_bus()
+    if report is not None:
+        _print_completeness(log_path, report)
     s = log.samples()
     t_end = float(s.t_s[-1]) if s.t_s.size else 0.0
     horiz = metrics.error_indexes(s.t_s, metrics.horizontal_error(s.north_m, s.east_m, s.ref_north_m, s.ref_east_m),
@@ -155,6 +182,15 @@ def _cmd_fly(args) -> int:
         print(f"{k:<6} {horiz[k]:>16.6g} {alt[k]:>13.6g}")
     ends_with_land = bool(items) and items[-1].command == NAV_LAND
     return 0 if log.completed and ends_with_land else 1
+
+
+def _print_completeness(path, report: dict) -> None:
+    topics = report["topics"]
+    print(f"telemetry captured to {path}: {report['samples']} samples on {len(topics)} topics, "
+          f"{report['lost']} lost ({'complete' if report['complete'] else 'INCOMPLETE'})")
+    for key, t in topics.items():
+        print(f"  {key:<34} {t['samples']:>8} samples  sim {t['first_t_us'] / 1e6:8.3f}..{t['last_t_us'] / 1e6:8.3f} s"
+              f"  gaps {t['gaps'] + t['missing_at_start']}")
 
 
 def _with_client(args, action) -> int:

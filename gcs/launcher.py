@@ -78,7 +78,8 @@ class StackConfig:
     autopilot_args: list[str] = field(default_factory=list)
     pin_cpu: bool = False         # lockstep: both processes on one core, no busy-polling
     spin_us: float = 300.0        # lockstep on separate cores: busy-poll this long before blocking
-    zenoh_connect: str | None = None
+    zenoh_connect: str | None = None     # join this router instead of embedding one
+    telemetry: bool = True               # Zenoh telemetry from both processes
 
 
 class StackError(RuntimeError):
@@ -88,10 +89,15 @@ class StackError(RuntimeError):
 class Stack:
     """A running SITL + autopilot pair. Use as a context manager; stop() is idempotent."""
 
-    def __init__(self, config: StackConfig, log=None):
+    def __init__(self, config: StackConfig, log=None, on_bus=None):
+        """on_bus(endpoint): called once the Zenoh router is reachable and before the children start
+        (where a capture subscribes, so it sees every sample from t = 0)."""
         self.config = config
         self.log = log or (lambda m: print(f"spider-gcs: {m}", file=sys.stderr, flush=True))
         self.procs: dict[str, subprocess.Popen] = {}
+        self.router = None
+        self.on_bus = on_bus
+        self.endpoint: str | None = None
 
     def start(self, ready_timeout_s: float = 30.0) -> "Stack":
         c = self.config
@@ -104,14 +110,17 @@ class Stack:
         ap = [sys.executable, "-m", "autopilot", "--instance", str(c.instance), "--controller", c.controller]
         if c.params_file:
             ap += ["--params", c.params_file]
-        if c.zenoh_connect:
-            sitl += ["--zenoh-connect", c.zenoh_connect]
-            ap += ["--zenoh-connect", c.zenoh_connect]
+        if c.telemetry:
+            self.endpoint = c.zenoh_connect or f"tcp/127.0.0.1:{ports(c.instance)['zenoh']}"
+            sitl += ["--zenoh-connect", self.endpoint]
+            ap += ["--zenoh-connect", self.endpoint]
         if lockstep and cpu is None and c.spin_us > 0:
             sitl += ["--spin-us", str(c.spin_us)]
             ap += ["--spin-us", str(c.spin_us)]
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         try:
+            if c.telemetry:
+                self._start_bus()
             for name, cmd in (("spider-sitl", sitl + c.sitl_args), ("spider-autopilot", ap + c.autopilot_args)):
                 self.procs[name] = subprocess.Popen(cmd, env=env, preexec_fn=_child_setup(cpu))
             self.wait_ready(ready_timeout_s)
@@ -119,6 +128,18 @@ class Stack:
             self.stop()
             raise
         return self
+
+    def _start_bus(self) -> None:
+        from spider_bus.router import BusUnavailable, open_session, start_router
+        try:
+            if self.config.zenoh_connect:
+                open_session(self.endpoint, timeout_s=2.0).close()     # fail early if unreachable
+            else:
+                self.router = start_router(self.endpoint)
+        except BusUnavailable as exc:
+            raise StackError(str(exc)) from None
+        if self.on_bus:
+            self.on_bus(self.endpoint)
 
     def wait_ready(self, timeout_s: float) -> None:
         """Heartbeat with MAV_STATE_STANDBY on the API port, from a listener closed right after."""
@@ -163,11 +184,18 @@ class Stack:
                 p.kill()
                 p.wait(2.0)
 
+    def close_bus(self) -> None:
+        """Stop the embedded router (after whoever listens on it has finished)."""
+        if self.router is not None:
+            self.router.close()
+            self.router = None
+
     def __enter__(self) -> "Stack":
         return self.start() if not self.procs else self
 
     def __exit__(self, *exc) -> None:
         self.stop()
+        self.close_bus()
 
 
 def supervise(stack: Stack) -> int:
@@ -185,10 +213,12 @@ def supervise(stack: Stack) -> int:
             except StackError as exc:
                 stack.log(f"{exc}; stopping the stack")
                 stack.stop()
+                stack.close_bus()
                 return 1
             time.sleep(0.1)
         stack.log("stopping the stack")
         stack.stop()
+        stack.close_bus()
         return 0
     finally:
         for s, h in old.items():

@@ -54,7 +54,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--spin-us", type=float, default=0.0,
                     help="lockstep: busy-poll this long for the answer before blocking (use when on separate cores)")
     ap.add_argument("--duration", type=float, default=0.0, help="stop after this much sim time [s] (0 = run until stopped)")
-    ap.add_argument("--zenoh-connect", default=None, help="Zenoh endpoint to publish telemetry to")
+    ap.add_argument("--zenoh-connect", default=None, metavar="ENDPOINT",
+                    help="publish telemetry to the Zenoh router at ENDPOINT (e.g. tcp/127.0.0.1:7447); off if not given")
+    ap.add_argument("--state-decimation", type=int, default=1,
+                    help="publish sitl/state every N-th physics step (default 1: the physics rate)")
     return ap
 
 
@@ -78,6 +81,16 @@ def main(argv=None) -> int:
         print(f"spider-sitl: cannot bind udp 127.0.0.1:{port}: {exc}", file=sys.stderr)
         return 1
 
+    if args.zenoh_connect:
+        from spider_bus.router import BusUnavailable
+        from .telemetry import SitlTelemetry
+        try:
+            server.telemetry = SitlTelemetry(args.instance, args.zenoh_connect, args.state_decimation)
+        except (BusUnavailable, ValueError) as exc:
+            print(f"spider-sitl: telemetry: {exc}", file=sys.stderr)
+            server.close()
+            return 2
+
     def stop(signum, frame):
         server.running = False
     signal.signal(signal.SIGTERM, stop)
@@ -90,6 +103,8 @@ def main(argv=None) -> int:
         stats, code = server.stats, 3
     finally:
         server.close()
+        if server.telemetry:
+            server.telemetry.close()
     span = (stats.last_frame_wall or 0) - (stats.first_frame_wall or 0)
     sim_s = vehicle.time_us * 1e-6
     rtf = sim_s / span if span > 0 else float("nan")

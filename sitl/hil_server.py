@@ -94,7 +94,8 @@ class HilServer:
         self.motor_cmd = np.zeros(4)
         self._got_actuators_for: int | None = None
         self.running = True
-        self.on_frame = None          # hook(t_us, vehicle) for telemetry publishers
+        self.telemetry = None         # SitlTelemetry, when a Zenoh bus is configured
+        self.waiting_s = 0.0
 
     # ---- receiving ------------------------------------------------------------------------------
     def _receive(self, timeout_s: float) -> None:
@@ -171,6 +172,8 @@ class HilServer:
         v = self.vehicle
         x = v.state
         s = self.sensors.sample(x, v.acceleration_ned())
+        if self.telemetry:
+            self.telemetry.sensors(t_us, s)
         pack = self.fast.pack
         out = pack(mavlink.MAVLink_hil_sensor_message, t_us, *s.accel_m_s2, *s.gyro_rad_s, 0.2, 0.0, 0.4,
                    s.pressure_hpa, 0.0, s.baro_alt_m, 20.0, HIL_SENSOR_FIELDS, 0)
@@ -190,12 +193,14 @@ class HilServer:
         while self.running and self.peer is None:
             self._receive(0.2)
         wall0 = time.monotonic()
+        tel = self.telemetry
+        if tel:
+            self.vehicle.record_substeps = True
+            tel.initial(self.vehicle)
         while self.running:
             t_us = self.vehicle.time_us
             if self.duration_us and t_us >= self.duration_us:
                 break
-            if self.on_frame:
-                self.on_frame(t_us, self.vehicle)
             try:
                 self.sock.sendto(self._frame_bytes(t_us), self.peer)
             except OSError:
@@ -214,6 +219,9 @@ class HilServer:
             else:
                 self._wait_realtime(t_us, wall0 + (t_us + self.control_dt_us) * 1e-6)
             self.vehicle.step(self.motor_cmd, self.n_sub)
+            if tel:
+                tel.after_step(t_us, self.n_sub, self.vehicle)
+                tel.link(t_us, self.stats, self.waiting_s)
         return self.stats
 
     def _spin(self, t_us: int) -> None:
@@ -248,10 +256,13 @@ class HilServer:
                 warned_at = waited
                 self.log(f"lockstep stall: waiting {waited:.1f} s for the actuator message of "
                          f"t={t_us * 1e-6:.3f} s (the autopilot is slow or paused)")
+                if self.telemetry:
+                    self.telemetry.link(t_us, self.stats, self.waiting_s + waited, force=True)
             if self.stall_timeout_s > 0 and waited > self.stall_timeout_s:
                 raise StallTimeout(f"no actuator message for t={t_us * 1e-6:.3f} s after "
                                    f"{waited:.1f} s (--stall-timeout); giving up")
         waited = time.monotonic() - start
+        self.waiting_s += waited
         self.stats.longest_wait_s = max(self.stats.longest_wait_s, waited)
         if warned_at:
             self.log(f"lockstep resumed after {waited:.1f} s at t={t_us * 1e-6:.3f} s")

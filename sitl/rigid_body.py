@@ -148,13 +148,15 @@ def _ground_contact(x: np.ndarray, prm: np.ndarray) -> None:
 
 @njit(cache=True)
 def integrate(x: np.ndarray, motor_cmd: np.ndarray, prm: np.ndarray, t_us: int, n_steps: int, dt_us: int,
-              force_n: np.ndarray, force_start_us: int, force_end_us: int, accel_out: np.ndarray) -> np.ndarray:
+              force_n: np.ndarray, force_start_us: int, force_end_us: int, accel_out: np.ndarray,
+              states_out: np.ndarray) -> np.ndarray:
     """Advance n_steps fixed RK4 steps of dt_us from time t_us with motor commands held.
 
     The external force force_n [N, NED] acts on steps whose start time lies in
     [force_start_us, force_end_us). Returns the new state (x is not modified) and writes into
     accel_out the NED acceleration at the end (what an accelerometer feels, with the ground's
-    normal force: zero while resting on the ground).
+    normal force: zero while resting on the ground), and into states_out[k] (if it has rows) the
+    state after step k, for the 1 kHz telemetry.
     """
     dt = dt_us * 1e-6
     w_cmd = commanded_rotor_speed(motor_cmd)
@@ -167,6 +169,8 @@ def integrate(x: np.ndarray, motor_cmd: np.ndarray, prm: np.ndarray, t_us: int, 
         f = force_n if force_start_us <= t < force_end_us else zero
         y = _rk4(y, w_cmd, prm, f, dt)
         _ground_contact(y, prm)
+        if k < states_out.shape[0]:
+            states_out[k] = y
     t_end = t_us + n_steps * dt_us
     f = force_n if force_start_us <= t_end < force_end_us else zero
     a = derivatives(y, w_cmd, prm, f)

@@ -14,6 +14,7 @@ from .rigid_body import initial_state, integrate
 from .vehicle_params import Perturbation, VehicleParams
 
 NEVER_US = np.iinfo(np.int64).max
+_NO_ROWS = np.zeros((0, 16))
 
 
 @dataclass(frozen=True)
@@ -61,6 +62,8 @@ class Vehicle:
         self.motor_cmd = np.zeros(4)
         self.disturbance: ForceDisturbance | None = None
         self._accel_ned = np.zeros(3)
+        self.record_substeps = False          # keep every physics step's state (telemetry)
+        self.substates = np.zeros((64, 16))
         self.set_perturbation(perturbation or Perturbation())
         self.step(self.motor_cmd, 0)          # acceleration of the initial state
 
@@ -79,7 +82,11 @@ class Vehicle:
         return np.zeros(3)
 
     def step(self, motor_cmd: np.ndarray, n_steps: int) -> np.ndarray:
-        """Hold motor_cmd (0 = stopped, else clipped to 10..500) for n_steps physics steps."""
+        """Hold motor_cmd (0 = stopped, else clipped to 10..500) for n_steps physics steps.
+
+        With record_substeps, substates[k] holds the state after step k (k < n_steps)."""
+        if self.record_substeps and n_steps > self.substates.shape[0]:
+            self.substates = np.zeros((n_steps, 16))
         self.motor_cmd = np.asarray(motor_cmd, dtype=float)
         d = self.disturbance
         if d is None:
@@ -87,7 +94,8 @@ class Vehicle:
         else:
             force, start, end = np.array(d.force_n), d.start_us, d.end_us
         self.state = integrate(self.state, self.motor_cmd, self._packed, self.time_us, n_steps,
-                               self.physics_dt_us, force, start, end, self._accel_ned)
+                               self.physics_dt_us, force, start, end, self._accel_ned,
+                               self.substates if self.record_substeps else _NO_ROWS)
         self.time_us += n_steps * self.physics_dt_us
         return self.state
 

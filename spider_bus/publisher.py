@@ -14,6 +14,12 @@ Zenoh keeps no history: a sample put before a subscriber (e.g. a capture) is kno
 is not delivered to it, so start captures first. (``Publisher.matching_status`` is no help here:
 in client mode it is True even with no subscriber anywhere.)
 
+Batching: a put per sample costs a thread wake-up in Zenoh (~8 context switches a lockstep frame
+at 1.2 kHz of samples, measured 4x slower flights), so samples are queued per topic and sent as
+one payload of JSON Lines (each sample's JSON object, newline-separated; JSON from msgspec never
+contains a raw newline) when 16 kB are queued or the oldest is 5 ms (wall) old. Subscribers split
+on newlines; a single-sample payload is plain JSON. ``flush()`` sends what is queued.
+
 Closing: call ``close()`` (or use ``with``) before the process exits. It undeclares the publishers
 and closes the session, which hands everything already put to the router; samples still queued
 in a session that is simply dropped at interpreter exit are not guaranteed to leave. An atexit
@@ -24,6 +30,7 @@ from __future__ import annotations
 
 import atexit
 import threading
+import time
 import weakref
 
 import msgspec
@@ -31,6 +38,10 @@ import zenoh
 
 from .keys import default_endpoint, make_key
 from .router import open_session
+
+BATCH_MAX_BYTES = 16 * 1024
+BATCH_MAX_AGE_S = 0.005
+BATCH_ENCODING = zenoh.Encoding("application/x-ndjson")   # JSON Lines; one line = one sample
 
 
 def _enc_hook(obj):
@@ -63,6 +74,9 @@ class TelemetryPublisher:
         self._session = open_session(self.endpoint, timeout_s=open_timeout_s)
         self._pubs: dict[str, zenoh.Publisher] = {}
         self._seq: dict[str, int] = {}
+        self._queued: dict[str, list[bytes]] = {}
+        self._queued_bytes = 0
+        self._last_flush = time.monotonic()
         self._lock = threading.Lock()
         self._encode = msgspec.json.Encoder(enc_hook=_enc_hook).encode
         self._closed = False
@@ -80,7 +94,7 @@ class TelemetryPublisher:
                 raise RuntimeError("TelemetryPublisher is closed")
             pub = self._session.declare_publisher(
                 self.key(topic),
-                encoding=zenoh.Encoding.APPLICATION_JSON,
+                encoding=BATCH_ENCODING,
                 congestion_control=zenoh.CongestionControl.BLOCK,
                 reliability=zenoh.Reliability.RELIABLE,
             )
@@ -100,12 +114,36 @@ class TelemetryPublisher:
         if "t_us" in payload or "seq" in payload:
             raise ValueError("payload must not contain 't_us' or 'seq': publish() sets them")
         with self._lock:
-            pub = self._pubs.get(topic) or self._publisher(topic)
+            if topic not in self._pubs:
+                self._publisher(topic)
+                self._queued[topic] = []
             seq = self._seq[topic]
-            data = self._encode({"t_us": t_us, "seq": seq, **payload})
-            pub.put(data)
+            # {"t_us":..,"seq":.., <payload fields>}: splice the stamp in front instead of copying the dict
+            body = self._encode(payload)
+            data = b'{"t_us":%d,"seq":%d%s' % (t_us, seq, (b"," + body[1:]) if len(body) > 2 else b"}")
+            self._queued[topic].append(data)
+            self._queued_bytes += len(data) + 1
             self._seq[topic] = seq + 1
+            if self._queued_bytes >= BATCH_MAX_BYTES or time.monotonic() - self._last_flush >= BATCH_MAX_AGE_S:
+                self._flush_locked()
         return seq
+
+    def flush_if_due(self) -> None:
+        """Send the queue if its oldest sample waited BATCH_MAX_AGE_S (call it from idle loops)."""
+        if self._queued_bytes and time.monotonic() - self._last_flush >= BATCH_MAX_AGE_S:
+            self.flush()
+
+    def flush(self) -> None:
+        with self._lock:
+            self._flush_locked()
+
+    def _flush_locked(self) -> None:
+        for topic, samples in self._queued.items():
+            if samples:
+                self._pubs[topic].put(b"\n".join(samples))
+                samples.clear()
+        self._queued_bytes = 0
+        self._last_flush = time.monotonic()
 
     def counts(self) -> dict[str, int]:
         """Samples published so far per topic (= the next seq)."""
@@ -118,6 +156,7 @@ class TelemetryPublisher:
         with self._lock:
             if self._closed:
                 return
+            self._flush_locked()
             self._closed = True
             pubs, self._pubs = list(self._pubs.values()), {}
         try:

@@ -179,8 +179,9 @@ class Capture:
 
     # -- bus side (zenoh callback thread: keep it short) ----------------------------------------
     def _on_sample(self, sample) -> None:
-        self._queue.put((str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
-        self._received += 1
+        data = sample.payload.to_bytes()
+        self._queue.put((str(sample.key_expr), data, time.time_ns()))
+        self._received += 1 + data.count(b"\n")
 
     # -- writer side --------------------------------------------------------------------------
     def _channel(self, key: str) -> int:
@@ -194,7 +195,13 @@ class Capture:
         self._channels[key] = cid
         return cid
 
-    def _write(self, key: str, data: bytes, recv_ns: int) -> None:
+    def _write(self, key: str, payload: bytes, recv_ns: int) -> None:
+        """One bus payload: a sample, or a batch of samples as JSON Lines (spider_bus.publisher)."""
+        for data in payload.split(b"\n"):
+            self._write_sample(key, data, recv_ns)
+        self._written += payload.count(b"\n")
+
+    def _write_sample(self, key: str, data: bytes, recv_ns: int) -> None:
         try:
             head = _decode_head(data)
             t_us, seq = head.t_us, head.seq

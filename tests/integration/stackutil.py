@@ -235,6 +235,8 @@ class Recorder:
     vel: list[tuple[float, float, float]] = field(default_factory=list)
     sysids: set = field(default_factory=set)
     heartbeat = None
+    disarmed_at_ms: int | None = None     # last LOCAL_POSITION_NED before the first disarm after arming
+    _was_armed: bool = False
 
     def __post_init__(self):
         self.client.handlers.append(self)
@@ -248,6 +250,10 @@ class Recorder:
             self.vel.append((msg.vx, msg.vy, msg.vz))
         elif kind == "HEARTBEAT" and msg.get_srcComponent() == mavlink.MAV_COMP_ID_AUTOPILOT1:
             self.heartbeat = msg
+            if self.armed:
+                self._was_armed = True
+            elif self._was_armed and self.disarmed_at_ms is None and self.t_ms:
+                self.disarmed_at_ms = self.t_ms[-1]
 
     def remove(self) -> None:
         if self in self.client.handlers:
@@ -305,10 +311,15 @@ def land_and_disarm(client: VehicleClient, rec: Recorder, timeout_s: float = 30.
     rec.wait(lambda r: not r.armed and r.alt_m < 0.05, timeout_s, "landed and disarmed")
 
 
-def rebased(log) -> list[tuple[int, tuple[float, float, float]]]:
-    """A FlightLog's LOCAL_POSITION_NED stream from mission start: (t_ms - t0_ms, (x, y, z))."""
+def rebased(log, until_ms: int | None = None) -> list[tuple[int, tuple[float, float, float]]]:
+    """A FlightLog's LOCAL_POSITION_NED stream from mission start: (t_ms - t0_ms, (x, y, z)).
+
+    until_ms (absolute, e.g. Recorder.disarmed_at_ms): cut there, since how many samples arrive
+    after the disarm (when the script stops listening) depends on wall-clock timing.
+    """
     assert log.t0_ms is not None, "the flight never showed the MISSION mode"
-    return [(t - log.t0_ms, p) for t, p in zip(log.t_ms, log.pos) if t >= log.t0_ms]
+    return [(t - log.t0_ms, p) for t, p in zip(log.t_ms, log.pos)
+            if t >= log.t0_ms and (until_ms is None or t <= until_ms)]
 
 
 def first_difference(a, b) -> str:

@@ -245,8 +245,9 @@ def test_publisher_stamps_seq_and_encodes_numpy(endpoint):
     np = pytest.importorskip("numpy")
     got = []
     # subscribe on the in-process router's own session (a client session beside it can deadlock)
+    # a payload is one sample or a batch of them as JSON Lines (spider_bus.publisher)
     sub = local_router(endpoint).declare_subscriber(
-        "spider/2/**", lambda s: got.append((str(s.key_expr), s.payload.to_bytes())))
+        "spider/2/**", lambda s: got.extend((str(s.key_expr), line) for line in s.payload.to_bytes().split(b"\n")))
     try:
         with TelemetryPublisher(2, "autopilot", endpoint) as pub:
             assert pub.publish("event", 10, {"kind": "arm", "detail": "armed"}) == 0
@@ -262,6 +263,7 @@ def test_publisher_stamps_seq_and_encodes_numpy(endpoint):
             time.sleep(0.01)
     finally:
         sub.undeclare()
+    got.sort(key=lambda kv: kv[0], reverse=True)       # topics are flushed in turn; order within a topic kept
     assert [k for k, _ in got] == ["spider/2/autopilot/event"] * 2 + ["spider/2/autopilot/control"]
     assert json.loads(got[0][1]) == {"t_us": 10, "seq": 0, "kind": "arm", "detail": "armed"}
     assert json.loads(got[1][1])["seq"] == 1
