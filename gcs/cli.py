@@ -26,18 +26,23 @@ def _add_paper(sub: argparse._SubParsersAction) -> None:
                    help="compose the SITL vehicle and the autopilot in this process (no sockets)")
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output directory (created)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    p.add_argument("--instance", "-i", type=int, default=None, help="stack instance (default: a free one)")
     p.set_defaults(func=_cmd_paper)
 
 
 def _cmd_paper(args: argparse.Namespace) -> int:
-    if not args.in_process:
-        print("spider-gcs paper: error: the multi-process paper run is not available yet; use --in-process",
-              file=sys.stderr)
-        return 2
     from .paper import run_paper
 
-    out = run_paper(args.out, in_process=True, progress=not args.no_progress)
+    out = run_paper(args.out, in_process=args.in_process, progress=not args.no_progress, instance=args.instance)
     print(out["tables_md"])
+    cmp_ = out["meta"].get("stack_vs_inprocess")
+    if cmp_:
+        ok = cmp_["largest_relative_difference"] <= cmp_["tolerance"]
+        print(f"stack vs in-process: largest relative difference {cmp_['largest_relative_difference']:.3g} "
+              f"at {cmp_['where']} (stack {cmp_['stack']}, in-process {cmp_['in_process']}): "
+              f"{'within' if ok else 'OUTSIDE'} {cmp_['tolerance']:g}")
+        lost = sum(c["lost"] for c in out["meta"]["captures"].values())
+        print(f"{len(out['meta']['captures'])} captures, {lost} samples lost")
     wall = out["meta"]["wall_s"]
     print(f"wrote {len(out['files'])} files to {args.out} "
           f"({out['meta']['flights']} flights, {wall['total']:.1f} s wall: "
@@ -316,9 +321,140 @@ def _add_vehicle_commands(sub) -> None:
     _add_oneshot(sub, "status", "print the vehicle's state and position", _cmd_status)
 
 
+# ------------------------------------------------------------------------------------- telemetry
+
+def _add_capture(sub) -> None:
+    p = sub.add_parser("capture", help="record Zenoh telemetry to MCAP until Ctrl-C",
+                       description="Subscribe to spider/<i>/** (or --keys) and write MCAP (schema encoding "
+                                   "jsonschema, Foxglove opens it as is). SIGINT/SIGTERM finalise the file and "
+                                   "print the completeness report (also stored in the file's metadata).")
+    p.add_argument("out", help="output .mcap file")
+    p.add_argument("--instance", "-i", type=int, default=0)
+    p.add_argument("--keys", default=None, help="key expression (default spider/<i>/**)")
+    p.add_argument("--zenoh-connect", default=None, metavar="ENDPOINT", help="router (default tcp/127.0.0.1:7447+i)")
+    p.set_defaults(func=_cmd_capture)
+
+
+def _cmd_capture(args) -> int:
+    from spider_bus.router import BusUnavailable
+    from .telemetry.capture import Capture
+    keys = args.keys or f"spider/{args.instance}/**"
+    try:
+        cap = Capture(args.out, keys=keys, connect=args.zenoh_connect or f"tcp/127.0.0.1:{7447 + args.instance}")
+    except (BusUnavailable, OSError) as exc:
+        print(f"spider-gcs capture: {exc}", file=sys.stderr)
+        return 1
+    print(f"capturing {keys} from {cap.endpoint} into {args.out} (Ctrl-C to stop)", file=sys.stderr, flush=True)
+    report = cap.run_until_signal()
+    _print_completeness(args.out, report)
+    return 0 if report["complete"] else 1
+
+
+def _add_log(sub) -> None:
+    p = sub.add_parser("log", help="check or recover an MCAP capture (e.g. after a crash)")
+    p.add_argument("action", choices=("check", "recover"))
+    p.add_argument("file")
+    p.add_argument("out", nargs="?", help="recover: the repaired file to write")
+    p.set_defaults(func=_cmd_log)
+
+
+def _cmd_log(args) -> int:
+    import json as _json
+    from .telemetry import logfile
+    try:
+        if args.action == "check":
+            r = logfile.check(args.file)
+        else:
+            if not args.out:
+                print("spider-gcs log recover: give the output file", file=sys.stderr)
+                return 2
+            r = logfile.recover(args.file, args.out)
+    except (OSError, ValueError) as exc:
+        print(f"spider-gcs log {args.action}: {exc}", file=sys.stderr)
+        return 1
+    print(_json.dumps(r, indent=2, default=str))
+    if args.action == "check":
+        return 0 if r.get("finalised") else 1
+    return 0
+
+
+def _add_replay(sub) -> None:
+    p = sub.add_parser("replay", help="republish a capture on Zenoh with its original timing")
+    p.add_argument("file")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--speed", type=float, default=1.0, help="S x the original pace (default 1)")
+    g.add_argument("--fast", action="store_true", help="as fast as possible")
+    p.add_argument("--keys", action="append", default=None, help="only these key expressions (repeatable)")
+    p.add_argument("--instance", "-i", type=int, default=None, help="republish as this instance")
+    p.add_argument("--zenoh-connect", default=None, metavar="ENDPOINT", help="router (default tcp/127.0.0.1:7447)")
+    p.set_defaults(func=_cmd_replay)
+
+
+def _cmd_replay(args) -> int:
+    from spider_bus.router import BusUnavailable
+    from .telemetry.replay import replay
+    if not args.fast and not args.speed > 0:
+        print("spider-gcs replay: --speed must be > 0", file=sys.stderr)
+        return 2
+    try:
+        r = replay(args.file, None if args.fast else args.speed, args.keys, args.zenoh_connect, instance=args.instance)
+    except (BusUnavailable, OSError, ValueError) as exc:
+        print(f"spider-gcs replay: {exc}", file=sys.stderr)
+        return 1
+    print(f"replayed {r['messages']} messages ({r['sim_s']:.2f} s of sim time) in {r['wall_s']:.2f} s")
+    return 0
+
+
+def _add_report(sub) -> None:
+    p = sub.add_parser("report", help="metrics and figures of the paper from a capture (markdown + PNG)")
+    p.add_argument("file", help="a capture (.mcap)")
+    p.add_argument("--out", required=True, metavar="DIR")
+    p.add_argument("--experiment", default=None, help="evaluate as this paper experiment (e.g. missions/paper/square.json)")
+    p.set_defaults(func=_cmd_report)
+
+
+def _cmd_report(args) -> int:
+    from .experiments import load_experiment
+    from .telemetry.report import write_report
+    try:
+        exp = load_experiment(args.experiment) if args.experiment else None
+        r = write_report(args.file, args.out, exp)
+    except (OSError, ValueError) as exc:
+        print(f"spider-gcs report: {exc}", file=sys.stderr)
+        return 1
+    print(f"report written to {args.out}/report.md")
+    print("index          horizontal      altitude")
+    for k in ("ISE", "IAE", "ITAE"):
+        print(f"{k:<6} {r['indexes']['horizontal'][k]:>16.6g} {r['indexes']['altitude'][k]:>13.6g}")
+    for k, v in (r["experiment"] or {}).items():
+        print(f"{k:<20} {v:.6g}")
+    return 0
+
+
+def _add_watch(sub) -> None:
+    p = sub.add_parser("watch", help="live terminal view of a running vehicle from Zenoh")
+    p.add_argument("--instance", "-i", type=int, default=0)
+    p.add_argument("--zenoh-connect", default=None, metavar="ENDPOINT", help="router (default tcp/127.0.0.1:7447+i)")
+    p.add_argument("--duration", type=float, default=0.0, help="stop after this many seconds (0 = until Ctrl-C)")
+    p.add_argument("--interval", type=float, default=0.5, help="refresh period [s]")
+    p.set_defaults(func=_cmd_watch)
+
+
+def _cmd_watch(args) -> int:
+    from spider_bus.router import BusUnavailable
+    from .telemetry.watch import watch
+    try:
+        return watch(args.instance, args.zenoh_connect or f"tcp/127.0.0.1:{7447 + args.instance}",
+                     args.duration, args.interval)
+    except BusUnavailable as exc:
+        print(f"spider-gcs watch: {exc}", file=sys.stderr)
+        return 1
+
+
 # ------------------------------------------------------------------------------------------- main
 
-_SUBCOMMANDS = (_add_paper, _add_up, _add_fly, _add_vehicle_commands, _add_param)
+_SUBCOMMANDS = (_add_paper, _add_up, _add_fly, _add_vehicle_commands, _add_param, _add_capture, _add_log,
+                _add_replay, _add_report, _add_watch)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -406,14 +406,23 @@ def _json_clean(obj):
     return obj
 
 
-def run_paper(out_dir: Path, in_process: bool = True, progress: bool = True) -> dict:
+def _rel_diff(a, b) -> float | None:
+    """|a - b| / max(|b|, 1e-9); None when either is missing or not finite (e.g. never settled)."""
+    if a is None or b is None or not (np.isfinite(a) and np.isfinite(b)):
+        return None
+    return abs(a - b) / max(abs(b), 1e-9)
+
+
+def run_paper(out_dir: Path, in_process: bool = True, progress: bool = True, instance: int | None = None) -> dict:
     """Fly every paper experiment x variant x controller, write results.json, tables.md and figures.
+
+    in_process=False flies each through the real lockstep stack (gcs.stack_runner), evaluates it
+    from its capture (out_dir/captures), and also runs the in-process runner to report the largest
+    relative difference between the two (meta.stack_vs_inprocess).
 
     Returns {"results": case -> variant -> controller -> metric -> value, "meta": wall times and
     flight facts, "tables_md": the tables as markdown, "files": the paths written}.
     """
-    if not in_process:
-        raise NotImplementedError("the multi-process paper run is not available yet; use in_process=True")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
@@ -421,6 +430,13 @@ def run_paper(out_dir: Path, in_process: bool = True, progress: bool = True) -> 
     n_flights = sum(len(exp.variants) * len(CONTROLLERS) for exp in experiments)
 
     results: dict = {}
+    inprocess_results: dict = {}
+    captures: dict = {}
+    worst = [0.0, None, None, None]
+    if not in_process:
+        from .launcher import free_instance
+        from .stack_runner import fly_experiment_stack
+        instance = free_instance() if instance is None else instance
     flights_meta: dict = {}
     written: list[Path] = []
     gains: dict = {}
@@ -433,11 +449,23 @@ def run_paper(out_dir: Path, in_process: bool = True, progress: bool = True) -> 
                 for controller in CONTROLLERS:
                     bar.set_postfix_str(f"{exp.name}/{variant}/{controller}")
                     t0 = time.perf_counter()
-                    rec = fly_experiment(exp, controller, variant)
+                    if in_process:
+                        rec = fly_experiment(exp, controller, variant)
+                    else:
+                        rec, capture_path, report = fly_experiment_stack(exp, controller, variant, instance,
+                                                                         out_dir / "captures")
+                        captures[str(capture_path)] = report
                     wall = time.perf_counter() - t0
                     flight_wall += wall
-                    results.setdefault(exp.name, {}).setdefault(variant, {})[controller] = \
-                        evaluate(exp.metrics, rec.samples())
+                    ours = evaluate(exp.metrics, rec.samples())
+                    results.setdefault(exp.name, {}).setdefault(variant, {})[controller] = ours
+                    if not in_process:
+                        ref = evaluate(exp.metrics, fly_experiment(exp, controller, variant).samples())
+                        inprocess_results.setdefault(exp.name, {}).setdefault(variant, {})[controller] = ref
+                        for k, v in ours.items():
+                            d = _rel_diff(v, ref.get(k))
+                            if d is not None and d > worst[0]:
+                                worst[:] = [d, f"{exp.name}/{variant}/{controller}/{k}", v, ref.get(k)]
                     sim_s = float(rec.t_s[-1] - rec.t_s[0] + (rec.t_s[1] - rec.t_s[0])) if rec.t_s.size > 1 else 0.0
                     flights_meta.setdefault(exp.name, {}).setdefault(variant, {})[controller] = {
                         "wall_s": wall, "sim_s": sim_s, "real_time_factor": sim_s / wall if wall > 0 else None,
@@ -461,9 +489,16 @@ def run_paper(out_dir: Path, in_process: bool = True, progress: bool = True) -> 
     tables_md = render_tables(results)
     (out_dir / "tables.md").write_text(tables_md)
     written.append(out_dir / "tables.md")
-    meta = {"in_process": True, "flights": n_flights, "controllers": list(CONTROLLERS),
+    meta = {"in_process": in_process, "flights": n_flights, "controllers": list(CONTROLLERS),
             "wall_s": {"total": time.perf_counter() - t_start, "flights": flight_wall, "figures": figure_wall},
             "flight": flights_meta}
+    if not in_process:
+        meta["stack_vs_inprocess"] = {"largest_relative_difference": worst[0], "where": worst[1],
+                                      "stack": worst[2], "in_process": worst[3], "tolerance": 1e-3}
+        meta["captures"] = {p: {"complete": r["complete"], "samples": r["samples"], "lost": r["lost"]}
+                            for p, r in captures.items() if r}
+        (out_dir / "results_inprocess.json").write_text(
+            json.dumps(_json_clean(inprocess_results), indent=2, allow_nan=False) + "\n")
     (out_dir / "results.json").write_text(
         json.dumps(_json_clean({"meta": meta, **results}), indent=2, allow_nan=False) + "\n")
     written.append(out_dir / "results.json")

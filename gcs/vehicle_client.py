@@ -28,6 +28,20 @@ class LinkError(RuntimeError):
     pass
 
 
+_INT_PARAM_FORMATS = {mavlink.MAV_PARAM_TYPE_UINT8: "<B", mavlink.MAV_PARAM_TYPE_INT8: "<b",
+                      mavlink.MAV_PARAM_TYPE_UINT16: "<H", mavlink.MAV_PARAM_TYPE_INT16: "<h",
+                      mavlink.MAV_PARAM_TYPE_UINT32: "<I", mavlink.MAV_PARAM_TYPE_INT32: "<i"}
+
+
+def param_value(msg) -> float:
+    """The value of a PARAM_VALUE: integer types are encoded bytewise in the float field (the vehicle's
+    AUTOPILOT_VERSION says MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE, as PX4's does)."""
+    fmt = _INT_PARAM_FORMATS.get(msg.param_type)
+    if fmt is None:
+        return msg.param_value
+    return float(struct.unpack(fmt, struct.pack("<f", msg.param_value)[:struct.calcsize(fmt)])[0])
+
+
 def result_name(result: int) -> str:
     entry = mavlink.enums["MAV_RESULT"].get(result)
     return entry.name if entry else str(result)
@@ -55,6 +69,8 @@ class VehicleClient:
         self.handlers = []                   # callables(msg) fed by every received message
         self.texts: list[str] = []
         self.heartbeat = None
+        self.param_types: dict[str, int] = {}     # MAV_PARAM_TYPE of every parameter seen
+        self.current_item: int | None = None      # the vehicle's current mission item, from the last download
         hb = self.wait_for(lambda m: m.get_type() == "HEARTBEAT" and m.get_srcComponent() == mavlink.MAV_COMP_ID_AUTOPILOT1,
                            timeout_s, "a vehicle heartbeat")
         self.target = hb.get_srcSystem()
@@ -74,6 +90,8 @@ class VehicleClient:
             self.heartbeat = msg
         elif kind == "STATUSTEXT":
             self.texts.append(msg.text)
+        elif kind == "PARAM_VALUE":
+            self.param_types[msg.param_id] = msg.param_type
         for h in self.handlers:
             h(msg)
 
@@ -189,10 +207,14 @@ class VehicleClient:
         raise LinkError(f"mission upload timed out after {timeout_s:g} s without a request or ack")
 
     def download_mission(self, timeout_s: float = 5.0) -> list[MissionItem]:
+        """The vehicle's mission, as uploaded. The vehicle marks its current item with `current` = 1 (Mission
+        Protocol, download); that is vehicle state, not part of the mission: it is kept in
+        self.current_item and the items come back with current = 0, like items loaded from a file."""
         m = self.conn.mav
         m.mission_request_list_send(self.target, mavlink.MAV_COMP_ID_AUTOPILOT1, 0)
         count = self.wait_for(lambda x: x.get_type() == "MISSION_COUNT", timeout_s, "MISSION_COUNT").count
         items = []
+        self.current_item = None
         for seq in range(count):
             for _ in range(5):
                 m.mission_request_int_send(self.target, mavlink.MAV_COMP_ID_AUTOPILOT1, seq, 0)
@@ -204,7 +226,9 @@ class VehicleClient:
                     continue
             else:
                 raise LinkError(f"mission download: no item {seq}")
-            items.append(MissionItem(it.seq, it.frame, it.command, it.current, it.autocontinue, it.param1, it.param2,
+            if it.current:
+                self.current_item = it.seq
+            items.append(MissionItem(it.seq, it.frame, it.command, 0, it.autocontinue, it.param1, it.param2,
                                      it.param3, it.param4, it.x * 1e-4, it.y * 1e-4, it.z))
         m.mission_ack_send(self.target, mavlink.MAV_COMP_ID_AUTOPILOT1, mavlink.MAV_MISSION_ACCEPTED, 0)
         return items
@@ -214,18 +238,29 @@ class VehicleClient:
         for _ in range(3):
             self.conn.mav.param_request_read_send(self.target, mavlink.MAV_COMP_ID_AUTOPILOT1, name.encode(), -1)
             try:
-                return self.wait_for(lambda m: m.get_type() == "PARAM_VALUE" and m.param_id == name, timeout_s,
-                                     f"PARAM_VALUE {name}").param_value
+                return param_value(self.wait_for(lambda m: m.get_type() == "PARAM_VALUE" and m.param_id == name,
+                                                 timeout_s, f"PARAM_VALUE {name}"))
             except LinkError:
                 continue
         raise LinkError(f"no PARAM_VALUE for {name}")
 
     def param_set(self, name: str, value: float, timeout_s: float = 2.0) -> float:
-        """PARAM_SET; returns the value in force (raises if the vehicle kept another value)."""
-        self.conn.mav.param_set_send(self.target, mavlink.MAV_COMP_ID_AUTOPILOT1, name.encode(), value,
-                                     mavlink.MAV_PARAM_TYPE_REAL32)
-        got = self.wait_for(lambda m: m.get_type() == "PARAM_VALUE" and m.param_id == name, timeout_s,
-                            f"PARAM_VALUE {name}").param_value
+        """PARAM_SET; returns the value in force (raises if the vehicle kept another value).
+
+        A parameter whose type is known to be an integer (from an earlier PARAM_VALUE) is sent bytewise with
+        its type, as ground stations do; otherwise as REAL32 (the vehicle takes that for integers too)."""
+        ptype = self.param_types.get(name, mavlink.MAV_PARAM_TYPE_REAL32)
+        fmt = _INT_PARAM_FORMATS.get(ptype)
+        wire = value
+        try:
+            if fmt is None or not (math.isfinite(value) and value == int(value)):
+                raise ValueError
+            wire = struct.unpack("<f", struct.pack(fmt, int(value)).ljust(4, b"\0"))[0]
+        except (ValueError, struct.error):
+            ptype, wire = mavlink.MAV_PARAM_TYPE_REAL32, value
+        self.conn.mav.param_set_send(self.target, mavlink.MAV_COMP_ID_AUTOPILOT1, name.encode(), wire, ptype)
+        got = param_value(self.wait_for(lambda m: m.get_type() == "PARAM_VALUE" and m.param_id == name, timeout_s,
+                                        f"PARAM_VALUE {name}"))
         if not math.isclose(got, value, rel_tol=1e-6, abs_tol=1e-9):
             reason = f" ({self.texts[-1]})" if self.texts else ""
             raise LinkError(f"{name}: vehicle kept {got:g}{reason}")
@@ -239,7 +274,7 @@ class VehicleClient:
         while time.monotonic() < deadline and (total is None or len(values) < total):
             msg = self.pump(0.1)
             if msg is not None and msg.get_type() == "PARAM_VALUE":
-                values[msg.param_id] = msg.param_value
+                values[msg.param_id] = param_value(msg)
                 total = msg.param_count
         if total is None or len(values) < total:
             raise LinkError(f"parameter list incomplete: {len(values)} of {total}")

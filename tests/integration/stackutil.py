@@ -311,15 +311,31 @@ def land_and_disarm(client: VehicleClient, rec: Recorder, timeout_s: float = 30.
     rec.wait(lambda r: not r.armed and r.alt_m < 0.05, timeout_s, "landed and disarmed")
 
 
-def rebased(log, until_ms: int | None = None) -> list[tuple[int, tuple[float, float, float]]]:
-    """A FlightLog's LOCAL_POSITION_NED stream from mission start: (t_ms - t0_ms, (x, y, z)).
+def mission_t0_ms(log, control_dt_ms: int = 5) -> int:
+    """The first control step flown in MISSION mode, from the reference stream's own timestamps.
 
-    until_ms (absolute, e.g. Recorder.disarmed_at_ms): cut there, since how many samples arrive
-    after the disarm (when the script stops listening) depends on wall-clock timing.
+    It is the first POSITION_TARGET_LOCAL_NED that differs from the one before (on the ground the
+    reference is the resting position; the first mission step moves it to the first item's target).
+    FlightLog.t0_ms should be the same step, but VehicleClient hands over the fast-decoded streams
+    before the other frames of their datagram, so when the MISSION heartbeat shares a datagram with
+    that step's LOCAL_POSITION_NED, t0_ms comes one step late (see
+    test_vehicle_client_keeps_the_order_of_frames_in_a_datagram). Checked against t0_ms here.
     """
-    assert log.t0_ms is not None, "the flight never showed the MISSION mode"
-    return [(t - log.t0_ms, p) for t, p in zip(log.t_ms, log.pos)
-            if t >= log.t0_ms and (until_ms is None or t <= until_ms)]
+    times = sorted(t for t in log.ref if log.t0_ms is None or t >= log.t0_ms - 10 * control_dt_ms)
+    assert log.t0_ms is not None and times, "the flight never showed the MISSION mode"
+    t0 = next((b for a, b in zip(times, times[1:]) if log.ref[b] != log.ref[a]), None)
+    assert t0 is not None and 0 <= log.t0_ms - t0 <= control_dt_ms, \
+        f"reference first moves at {t0} ms, FlightLog.t0_ms = {log.t0_ms} ms"
+    return t0
+
+
+def rebased(log, t0_ms: int | None = None) -> list[tuple[int, tuple[float, float, float]]]:
+    """A FlightLog's LOCAL_POSITION_NED stream from mission start: (t_ms - t0, (x, y, z)).
+
+    t0 = mission_t0_ms(log) unless given.
+    """
+    t0 = mission_t0_ms(log) if t0_ms is None else t0_ms
+    return [(t - t0, p) for t, p in zip(log.t_ms, log.pos) if t >= t0]
 
 
 def first_difference(a, b) -> str:
@@ -329,6 +345,6 @@ def first_difference(a, b) -> str:
     return f"lengths {len(a)} vs {len(b)}" if len(a) != len(b) else "identical"
 
 
-def run(args: list[str], timeout_s: float) -> subprocess.CompletedProcess:
-    return subprocess.run(args, cwd=ROOT, capture_output=True, text=True, timeout=timeout_s,
+def run(args: list[str], timeout_s: float, cwd=ROOT) -> subprocess.CompletedProcess:
+    return subprocess.run(args, cwd=cwd, capture_output=True, text=True, timeout=timeout_s,
                           env=dict(os.environ, PYTHONUNBUFFERED="1"))

@@ -27,7 +27,7 @@ from gcs.vehicle_client import LinkError, VehicleClient, mavlink
 
 from stackutil import (  # tests/integration is on sys.path (rootdir conftest, no package)
     ALL_RESULTS, BIN, MISSIONS, OwnStack, Proc, Recorder, first_difference, instance_processes, land_and_disarm,
-    rebased, run, takeoff_and_hover, wait_no_processes,
+    mission_t0_ms, rebased, run, takeoff_and_hover, wait_no_processes,
 )
 
 MAV_CMD_USER_1 = 31010
@@ -108,8 +108,9 @@ def assert_contiguous(stream, what: str) -> None:
 
 
 # ---- 1. the square through the CLI ----------------------------------------------------------------
-def test_square_flies_end_to_end_through_spider_gcs_fly(instance):
-    res = run([str(BIN / "spider-gcs"), "fly", str(SQUARE), "--instance", str(instance)], timeout_s=180)
+def test_square_flies_end_to_end_through_spider_gcs_fly(instance, tmp_path):
+    # in tmp_path: fly writes its capture and .tlog to ./logs by default
+    res = run([str(BIN / "spider-gcs"), "fly", str(SQUARE), "--instance", str(instance)], timeout_s=180, cwd=tmp_path)
     out = res.stdout
     assert res.returncode == 0, f"exit {res.returncode}\nstdout:\n{out}\nstderr:\n{res.stderr}"
     assert re.search(r": completed;", out), out
@@ -164,15 +165,19 @@ def test_lockstep_metrics_equal_the_in_process_runner(case, variant, instance, m
         client.close()
         stack.stop()
     assert log.completed, log.reached
-    got = evaluate(exp.metrics, log.samples())
     want = evaluate(exp.metrics, fly_experiment(exp, "masmc", variant).samples())
+    # t = 0 from the reference stream (FlightLog.t0_ms is often one step late: the client's order bug)
+    t0 = mission_t0_ms(log)
+    got = evaluate(exp.metrics, dataclasses.replace(log, t0_ms=t0).samples())
+    as_logged = evaluate(exp.metrics, log.samples())
     assert got.keys() == want.keys()
-    table = [f"{case}/{variant} masmc: index, lockstep, in-process, relative difference"]
+    table = [f"{case}/{variant} masmc: index, lockstep, in-process, relative difference; "
+             f"with FlightLog.t0_ms ({log.t0_ms - t0} ms later) and its difference"]
     bad = []
     for k in want:
-        rel = abs(got[k] - want[k]) / max(abs(want[k]), 1e-12) if got[k] != want[k] else 0.0
-        table.append(f"  {k:<20} {got[k]:>14.8g} {want[k]:>14.8g} {rel:>10.2e}")
-        if not (math.isfinite(got[k]) and rel <= 1e-3 or abs(got[k] - want[k]) <= 1e-9):
+        rel, rel_logged = (abs(v - want[k]) / max(abs(want[k]), 1e-12) for v in (got[k], as_logged[k]))
+        table.append(f"  {k:<20} {got[k]:>14.8g} {want[k]:>14.8g} {rel:>10.2e}   {as_logged[k]:>14.8g} {rel_logged:>10.2e}")
+        if not (math.isfinite(got[k]) and (rel <= 1e-3 or abs(got[k] - want[k]) <= 1e-9)):
             bad.append(k)
     print("\n".join(table))
     assert not bad, f"indexes differ by more than 1e-3 relative: {bad}\n" + "\n".join(table)
@@ -351,7 +356,7 @@ def test_disturbance_command_moves_the_hovering_vehicle_and_bad_values_are_denie
         # out of range: DENIED, with a reason, and nothing applied
         with pytest.raises(LinkError, match="DENIED"):
             client.command(MAV_CMD_USER_1, 0.0, 0.0, 5.0, 1.0)
-        assert any("fz" in t for t in client.texts[-3:]), client.texts[-3:]
+        client.wait_for(lambda m: m.get_type() == "STATUSTEXT" and "fz" in m.text, 2.0, "the reason of the refusal")
         assert client.command(MAV_CMD_USER_1, 0.0, 0.0, 5.0, 1.0, accept=ALL_RESULTS) == mavlink.MAV_RESULT_DENIED
         t_denied = rec.t_s
         rec.wait_sim(1.5, 10.0)
@@ -399,7 +404,9 @@ def test_bad_input_never_crashes_a_process(instance):
         with pytest.raises(LinkError, match=r"mission upload refused: MAV_MISSION_INVALID"):
             c.upload_mission(bad)
         assert any("mission item 0 rejected" in t for t in c.texts[-3:]), c.texts[-3:]
-        assert c.download_mission() == old
+        # `current` marks the vehicle's current item on download: compare the mission itself
+        assert [dataclasses.replace(it, current=0) for it in c.download_mission()] == \
+            [dataclasses.replace(it, current=0) for it in old]
 
         # still flying: hovering at 1 m, then the kept mission flies to the end from the hover
         rec.wait_sim(1.0, 10.0)
@@ -427,9 +434,10 @@ def test_bad_command_lines_exit_2_with_a_message(tmp_path):
     assert "missing.waypoints" in res.stderr, res.stderr
 
 
-# ---- product bugs found here (strict xfail: they fail today; remove the marker with the fix) -----
-@pytest.mark.xfail(strict=True, reason="product bug: a truncated frame left in the pymavlink parser eats the next "
-                                       "datagram's command (autopilot/links/gcs.py GcsLink.poll)")
+# ---- one frame must not spoil the next: the UDP datagram is the unit -------------------------------
+# (Both failed against commit 3c03525, where a truncated frame stayed in the link's pymavlink parser
+# and garbage from any address took the API link's streams; GcsLink now parses each datagram on its
+# own and only valid MAVLink makes a peer.)
 def test_truncated_frame_on_the_api_port_does_not_swallow_the_next_command(instance):
     with OwnStack(instance) as st:
         c = st.client
@@ -438,6 +446,22 @@ def test_truncated_frame_on_the_api_port_does_not_swallow_the_next_command(insta
         assert c.command(12345, retries=0, accept=ALL_RESULTS) == mavlink.MAV_RESULT_UNSUPPORTED
 
 
+def test_garbage_from_another_address_does_not_take_the_api_link_away(instance):
+    with OwnStack(instance) as st:
+        c = st.client
+        rec = Recorder(c)
+        rec.wait_sim(0.1, 5.0)
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            s.sendto(GARBAGE, ("127.0.0.1", ports(instance)["api_local"]))
+            time.sleep(0.1)
+            n = len(rec.t_ms)
+            deadline = time.monotonic() + 1.0
+            while time.monotonic() < deadline:
+                c.pump(0.05)
+        assert len(rec.t_ms) > n, "no LOCAL_POSITION_NED reached the client for 1 s after a garbage datagram"
+
+
+# ---- product bugs found here (strict xfail: they fail today; remove the marker with the fix) -----
 @pytest.mark.xfail(strict=True, reason="product bug: a truncated frame on the HIL port makes the SITL drop the next "
                                        "world command the autopilot forwards, which was already ACCEPTED "
                                        "(sitl/hil_server.py HilServer._receive)")
@@ -455,21 +479,13 @@ def test_truncated_frame_on_the_hil_port_does_not_swallow_a_world_command(instan
     assert m and int(m.group(1)) == 1, err
 
 
-@pytest.mark.xfail(strict=True, reason="product bug: any datagram, even garbage, redirects the API link's streams to "
-                                       "its sender (autopilot/links/gcs.py GcsLink.poll sets lk.remote before parsing)")
-def test_garbage_from_another_address_does_not_take_the_api_link_away(instance):
+@pytest.mark.xfail(strict=True, reason="product bug: GcsLink._ack sends the COMMAND_ACK before the STATUSTEXT that "
+                                       "says why, so VehicleClient.command names the previous text as the reason")
+def test_a_denied_command_is_reported_with_its_reason(instance):
     with OwnStack(instance) as st:
-        c = st.client
-        rec = Recorder(c)
-        rec.wait_sim(0.1, 5.0)
-        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-            s.sendto(GARBAGE, ("127.0.0.1", ports(instance)["api_local"]))
-            time.sleep(0.1)
-            n = len(rec.t_ms)
-            deadline = time.monotonic() + 1.0
-            while time.monotonic() < deadline:
-                c.pump(0.05)
-        assert len(rec.t_ms) > n, "no LOCAL_POSITION_NED reached the client for 1 s after a garbage datagram"
+        with pytest.raises(LinkError) as refused:
+            st.client.command(MAV_CMD_USER_1, 0.0, 0.0, 5.0, 1.0)
+    assert re.search(r"DENIED \(.*fz", str(refused.value)), str(refused.value)
 
 
 @pytest.mark.xfail(strict=True, reason="product bug: VehicleClient._read hands the fast-decoded streams over before "

@@ -1,0 +1,165 @@
+"""Reports from a capture: the paper's indexes and figures from any MCAP file of a flight.
+
+A capture holds autopilot/control (one sample per control step: mode, reference, and per loop the
+measurement the autopilot used) and sitl/state (ground truth at the physics rate). The flight is
+rebuilt as a `FlightRecord` on the control-step time base, with t = 0 at the first step flown in
+MISSION mode (the same origin as `spider-gcs fly` and the in-process runner), so the same
+metrics and figure code serve all three.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..experiments import Experiment, evaluate
+from ..inprocess import FlightRecord
+from ..metrics import error_indexes, horizontal_error
+from .logfile import read_messages
+
+AXES = ("X", "Y", "Z", "ROLL", "PITCH", "YAW")
+
+
+def record_from_capture(path, instance: int | None = None, allow_truncated: bool = False) -> FlightRecord:
+    """The flight in a capture as a FlightRecord (positions and angles as the autopilot measured them)."""
+    control, state_by_t = [], {}
+    for topic, _schema, _log_time, msg in read_messages(path, allow_truncated=allow_truncated):
+        parts = topic.split("/")
+        if len(parts) != 4 or (instance is not None and parts[1] != str(instance)):
+            continue
+        kind = f"{parts[2]}/{parts[3]}"
+        if kind == "autopilot/control":
+            control.append(msg)
+        elif kind == "sitl/state":
+            state_by_t[msg["t_us"]] = msg
+    if not control:
+        raise ValueError(f"{path}: no autopilot/control samples")
+    t0_us = next((c["t_us"] for c in control if c["mode"] == "MISSION"), None)
+    if t0_us is None:
+        raise ValueError(f"{path}: the vehicle never flew in MISSION mode")
+    control = [c for c in control if c["t_us"] >= t0_us]
+    n = len(control)
+    t = np.empty(n)
+    state = np.zeros((n, 12))
+    ref = np.empty((n, 4))
+    u = np.empty((n, 4))
+    cmd = np.empty((n, 4))
+    att = np.empty((n, 2))
+    k_a = np.full((n, 6), np.nan)
+    s = np.full((n, 6), np.nan)
+    seq = np.empty(n, dtype=np.int32)
+    for i, c in enumerate(control):
+        loops = c["loops"]
+        t[i] = (c["t_us"] - t0_us) * 1e-6
+        state[i, 0] = loops["X"]["meas"]
+        state[i, 1] = loops["Y"]["meas"]
+        state[i, 2] = -loops["Z"]["meas"]
+        state[i, 6] = loops["ROLL"]["meas"]
+        state[i, 7] = loops["PITCH"]["meas"]
+        state[i, 8] = loops["YAW"]["meas"]
+        truth = state_by_t.get(c["t_us"])
+        if truth is not None:
+            state[i, 3:6] = truth["vel_ned_m_s"]
+            state[i, 9:12] = truth["rates_rad_s"]
+        r = c["reference"]
+        ref[i] = (r["north_m"], r["east_m"], r["alt_m"], r["yaw_rad"])
+        u[i] = c["u"]
+        cmd[i] = c["motor_cmd"]
+        att[i] = (loops["ROLL"]["ref"], loops["PITCH"]["ref"])
+        for j, axis in enumerate(AXES):
+            if loops[axis]["k_a"] is not None:
+                k_a[i, j] = loops[axis]["k_a"]
+            if loops[axis]["s"] is not None:
+                s[i, j] = loops[axis]["s"]
+        seq[i] = c["mission_seq"]
+    completed = control[-1]["mode"] in ("DISARMED", "ARMED")
+    return FlightRecord(t, state, ref, u, cmd, att, k_a, s, seq, completed)
+
+
+def flight_indexes(rec: FlightRecord) -> dict[str, dict[str, float]]:
+    """The indexes `spider-gcs fly` prints: horizontal and altitude error over the whole mission."""
+    smp = rec.samples()
+    t_end = float(smp.t_s[-1]) + 1.0 if smp.t_s.size else 1.0
+    return {
+        "horizontal": error_indexes(smp.t_s, horizontal_error(smp.north_m, smp.east_m, smp.ref_north_m, smp.ref_east_m),
+                                    0.0, t_end),
+        "altitude": error_indexes(smp.t_s, smp.ref_alt_m - smp.alt_m, 0.0, t_end),
+    }
+
+
+def write_report(path, out_dir, experiment: Experiment | None = None, allow_truncated: bool = False) -> dict:
+    """Markdown and PNG report of one capture; returns the indexes."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    rec = record_from_capture(path, allow_truncated=allow_truncated)
+    indexes = flight_indexes(rec)
+    exp_metrics = evaluate(experiment.metrics, rec.samples()) if experiment else None
+    t = rec.t_s
+    alt = -rec.state[:, 2]
+
+    fig, ax = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
+    ax[0].plot(t, rec.reference[:, 2], "k--", lw=1, label="reference")
+    ax[0].plot(t, alt, lw=1.2, label="altitude")
+    ax[0].set_ylabel("altitude [m]")
+    ax[0].legend()
+    ax[1].plot(t, rec.u[:, 0], lw=1)
+    ax[1].set_ylabel("u1 [N]")
+    ax[1].set_xlabel("t [s] after mission start")
+    fig.tight_layout()
+    fig.savefig(out / "altitude.png", dpi=110)
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(6, 6))
+    ax.plot(rec.reference[:, 1], rec.reference[:, 0], "k--", lw=1, label="reference")
+    ax.plot(rec.state[:, 1], rec.state[:, 0], lw=1.2, label="path")
+    ax.set_xlabel("east [m]")
+    ax.set_ylabel("north [m]")
+    ax.set_aspect("equal", "datalim")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(out / "xy_path.png", dpi=110)
+    plt.close(fig)
+
+    fig, ax = plt.subplots(3, 2, figsize=(11, 7), sharex=True)
+    refs = (rec.att_ref[:, 0], rec.att_ref[:, 1], rec.reference[:, 3])
+    for i, name in enumerate(("roll", "pitch", "yaw")):
+        ax[i, 0].plot(t, refs[i], "k--", lw=1)
+        ax[i, 0].plot(t, rec.state[:, 6 + i], lw=1)
+        ax[i, 0].set_ylabel(f"{name} [rad]")
+        ax[i, 1].plot(t, rec.u[:, 1 + i], lw=1)
+        ax[i, 1].set_ylabel(f"u{2 + i} [N m]")
+    ax[2, 0].set_xlabel("t [s]")
+    ax[2, 1].set_xlabel("t [s]")
+    fig.tight_layout()
+    fig.savefig(out / "attitude.png", dpi=110)
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(9, 4))
+    for j, axis in enumerate(AXES):
+        if np.isfinite(rec.k_a[:, j]).any():
+            ax.plot(t, rec.k_a[:, j], lw=1, label=axis)
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("K_a (MASMC switching gain)")
+    if ax.lines:
+        ax.legend()
+    fig.tight_layout()
+    fig.savefig(out / "adaptive_gains.png", dpi=110)
+    plt.close(fig)
+
+    lines = [f"# Flight report: {Path(path).name}", "",
+             f"{t.size} control steps, {t[-1]:.2f} s after mission start; "
+             f"{'landed and disarmed' if rec.completed else 'did not land'}.", "",
+             "| index | horizontal | altitude |", "|---|---|---|"]
+    for k in ("ISE", "IAE", "ITAE"):
+        lines.append(f"| {k} | {indexes['horizontal'][k]:.6g} | {indexes['altitude'][k]:.6g} |")
+    if exp_metrics:
+        lines += ["", f"## Experiment {experiment.name}: {experiment.title}", "", "| metric | value |", "|---|---|"]
+        lines += [f"| {k} | {v:.6g} |" for k, v in exp_metrics.items()]
+    lines += ["", "![altitude](altitude.png)", "![xy](xy_path.png)", "![attitude](attitude.png)",
+              "![gains](adaptive_gains.png)", ""]
+    (out / "report.md").write_text("\n".join(lines))
+    return {"indexes": indexes, "experiment": exp_metrics}

@@ -1,0 +1,96 @@
+"""`spider-gcs watch`: a live terminal view of one vehicle from its Zenoh telemetry.
+
+Shows mode, mission item, position, altitude error, MASMC's K_a, the control loop rate (sim
+samples per wall second) and, per topic, the receive rate and the samples lost (sequence gaps).
+"""
+from __future__ import annotations
+
+import signal
+import sys
+import threading
+import time
+
+import msgspec
+
+from spider_bus.router import local_router, open_session
+
+_decode = msgspec.json.Decoder().decode
+
+
+class _View:
+    def __init__(self):
+        self.lock = threading.Lock()
+        self.last: dict[str, dict] = {}
+        self.count: dict[str, int] = {}
+        self.lost: dict[str, int] = {}
+        self.next_seq: dict[str, int] = {}
+
+    def on_sample(self, sample) -> None:
+        key = str(sample.key_expr)
+        for line in sample.payload.to_bytes().split(b"\n"):
+            try:
+                msg = _decode(line)
+            except msgspec.DecodeError:
+                continue
+            with self.lock:
+                seq = msg.get("seq", 0)
+                expect = self.next_seq.get(key)
+                if expect is not None and seq > expect:
+                    self.lost[key] = self.lost.get(key, 0) + seq - expect
+                self.next_seq[key] = seq + 1
+                self.count[key] = self.count.get(key, 0) + 1
+                self.last[key] = msg
+
+
+def render(view: _View, instance: int, rates: dict[str, float]) -> str:
+    with view.lock:
+        ctl = view.last.get(f"spider/{instance}/autopilot/control")
+        lines = [f"spider instance {instance}"]
+        if ctl:
+            loops = ctl["loops"]
+            z = loops["Z"]
+            ka = " ".join(f"{a}={loops[a]['k_a']:.3f}" for a in ("Z", "ROLL", "PITCH", "YAW") if loops[a]["k_a"] is not None)
+            lines += [f"  t {ctl['t_us'] / 1e6:9.3f} s   mode {ctl['mode']:<9} mission item {ctl['mission_seq']}",
+                      f"  position N {loops['X']['meas']:+.3f} E {loops['Y']['meas']:+.3f} alt {z['meas']:.3f} m"
+                      f"   altitude error {z['error']:+.4f} m",
+                      f"  K_a {ka or '(not MASMC)'}"]
+        else:
+            lines.append("  (no autopilot/control samples yet)")
+        lines.append("  topic                              rate [1/s]   received    lost")
+        for key in sorted(view.count):
+            lines.append(f"  {key:<34} {rates.get(key, 0.0):>10.0f} {view.count[key]:>10} {view.lost.get(key, 0):>7}")
+    return "\n".join(lines)
+
+
+def watch(instance: int, endpoint: str, duration_s: float = 0.0, interval_s: float = 0.5, out=sys.stdout) -> int:
+    view = _View()
+    session = local_router(endpoint)
+    own = session is None
+    if own:
+        session = open_session(endpoint)
+    sub = session.declare_subscriber(f"spider/{instance}/**", view.on_sample)
+    stop = threading.Event()
+    old = {s: signal.signal(s, lambda *a: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+    t_end = time.monotonic() + duration_s if duration_s > 0 else float("inf")
+    prev = dict(view.count)
+    prev_t = time.monotonic()
+    try:
+        while not stop.is_set() and time.monotonic() < t_end:
+            stop.wait(interval_s)
+            now = time.monotonic()
+            with view.lock:
+                counts = dict(view.count)
+            rates = {k: (v - prev.get(k, 0)) / (now - prev_t) for k, v in counts.items()}
+            prev, prev_t = counts, now
+            text = render(view, instance, rates)
+            if out.isatty():
+                out.write("\x1b[H\x1b[2J")
+            out.write(text + "\n")
+            out.flush()
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+        sub.undeclare()
+        if own:
+            session.close()
+    return 0
