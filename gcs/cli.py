@@ -27,13 +27,20 @@ def _add_paper(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output directory (created)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     p.add_argument("--instance", "-i", type=int, default=None, help="stack instance (default: a free one)")
+    p.add_argument("--cases", nargs="+", default=None, metavar="CASE",
+                   help="only these cases (altitude_step rangeability square perturbed_step perturbed_square disturbance)")
     p.set_defaults(func=_cmd_paper)
 
 
 def _cmd_paper(args: argparse.Namespace) -> int:
     from .paper import run_paper
 
-    out = run_paper(args.out, in_process=args.in_process, progress=not args.no_progress, instance=args.instance)
+    try:
+        out = run_paper(args.out, in_process=args.in_process, progress=not args.no_progress, instance=args.instance,
+                        cases=args.cases)
+    except ValueError as exc:
+        print(f"spider-gcs paper: {exc}", file=sys.stderr)
+        return 2
     print(out["tables_md"])
     cmp_ = out["meta"].get("stack_vs_inprocess")
     if cmp_:

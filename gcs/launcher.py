@@ -40,6 +40,16 @@ def _child_setup(cpu: int | None):
     return setup
 
 
+MAX_INSTANCE = 39
+
+
+def check_instance(instance: int) -> None:
+    """Instance numbers whose ports collide with another's are refused: 10 (its API port 14540+10 is
+    the ground-station port 14550) and 40+ (14540+i would be instance i-40's local API port 14580+i-40)."""
+    if not 0 <= instance <= MAX_INSTANCE or instance == 10:
+        raise ValueError(f"instance {instance}: use 0..9 or 11..{MAX_INSTANCE} (10 and 40+ collide with other ports)")
+
+
 def ports(instance: int) -> dict[str, int]:
     return {"hil": 4560 + instance, "gcs_local": 18570 + instance, "api_local": 14580 + instance,
             "api": 14540 + instance, "zenoh": 7447 + instance}
@@ -58,9 +68,9 @@ def instance_is_free(instance: int) -> bool:
     return True
 
 
-def free_instance(start: int = 0, stop: int = 100) -> int:
-    for i in range(start, stop):
-        if instance_is_free(i):
+def free_instance(start: int = 0, stop: int = MAX_INSTANCE + 1) -> int:
+    for i in range(start, min(stop, MAX_INSTANCE + 1)):
+        if i != 10 and instance_is_free(i):
             return i
     raise RuntimeError(f"no free instance in {start}..{stop - 1}")
 
@@ -101,6 +111,10 @@ class Stack:
 
     def start(self, ready_timeout_s: float = 30.0) -> "Stack":
         c = self.config
+        try:
+            check_instance(c.instance)
+        except ValueError as exc:
+            raise StackError(str(exc)) from None
         lockstep = not c.realtime
         cpu = (c.instance % os.cpu_count()) if (c.pin_cpu and lockstep) else None
         sitl = [sys.executable, "-m", "sitl", "--instance", str(c.instance), "--seed", str(c.seed)]

@@ -413,7 +413,8 @@ def _rel_diff(a, b) -> float | None:
     return abs(a - b) / max(abs(b), 1e-9)
 
 
-def run_paper(out_dir: Path, in_process: bool = True, progress: bool = True, instance: int | None = None) -> dict:
+def run_paper(out_dir: Path, in_process: bool = True, progress: bool = True, instance: int | None = None,
+              cases: list[str] | None = None) -> dict:
     """Fly every paper experiment x variant x controller, write results.json, tables.md and figures.
 
     in_process=False flies each through the real lockstep stack (gcs.stack_runner), evaluates it
@@ -426,7 +427,9 @@ def run_paper(out_dir: Path, in_process: bool = True, progress: bool = True, ins
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
-    experiments = paper_experiments()
+    experiments = [e for e in paper_experiments() if cases is None or e.name in cases]
+    if not experiments:
+        raise ValueError(f"no paper case among {cases}")
     n_flights = sum(len(exp.variants) * len(CONTROLLERS) for exp in experiments)
 
     results: dict = {}

@@ -16,7 +16,7 @@ import time  # noqa: E402
 from pymavlink import mavutil  # noqa: E402
 
 from autopilot.mission_item import MissionItem  # noqa: E402
-from spider_link.fastlink import STREAM_MESSAGES, FastLink  # noqa: E402
+from spider_link.fastlink import STREAM_MESSAGES, FastLink, decode_in_order  # noqa: E402
 
 mavlink = mavutil.mavlink
 GCS_SYSID = 255
@@ -126,12 +126,7 @@ class VehicleClient:
             return
         if self.tlog:
             self.tlog.write(struct.pack(">Q", int(time.time() * 1e6)) + data)
-        known, rest = self.fast.unpack(data)
-        msgs = [rec for _, _, _, rec in known]
-        if rest:
-            msgs += self.conn.mav.parse_buffer(rest) or []
-            if known:                          # keep the datagram's order for the rare mixed case
-                msgs.sort(key=lambda m: 0)
+        msgs, _leftover = decode_in_order(self.fast, self.conn.mav, data)   # in the order sent
         self.pending.extend(msgs)
 
     def wait_for(self, predicate, timeout_s: float, what: str):

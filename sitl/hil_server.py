@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
-from spider_link.fastlink import HIL_MESSAGES, FastLink
+from spider_link.fastlink import HIL_MESSAGES, FastLink, parse_datagram
 
 from .sensors import Sensors
 from .vehicle import ForceDisturbance, Vehicle
@@ -119,10 +119,12 @@ class HilServer:
         if not rest:
             return
         try:
-            msgs = self.mav.parse_buffer(rest) or []
+            msgs, leftover = parse_datagram(self.mav, rest)
         except Exception as exc:       # a malformed frame must not stop the vehicle
             self._bad(f"unparsable datagram from {addr}: {exc}")
             return
+        if leftover:
+            self._bad(f"frame cut short from {addr} ({leftover} bytes, ignored)")
         for msg in msgs:
             kind = msg.get_type()
             if kind == "BAD_DATA":

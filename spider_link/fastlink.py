@@ -87,6 +87,24 @@ class FastLink:
         crc = _crc(body[1:] + bytes((spec.crc_extra,)))
         return body + struct.pack("<H", crc)
 
+    def split(self, data: bytes) -> list:
+        """The datagram's frames in order: a record for each fast message, the raw bytes of every other
+        frame (or of an unreadable tail)."""
+        out = []
+        i, n = 0, len(data)
+        while i < n:
+            if data[i] != MAGIC_V2 or n - i < 12:
+                out.append(data[i:])
+                break
+            end = i + 12 + data[i + 1] + (13 if data[i + 2] & 1 else 0)
+            frame = data[i:min(end, n)]
+            known, rest = self.unpack(frame)
+            out.extend(rec for _, _, _, rec in known)
+            if rest:
+                out.append(rest)
+            i = end
+        return out
+
     def unpack(self, data: bytes):
         """Split a datagram: (known, rest). known = [(msg_id, sysid, compid, record)] for fast messages
         (a record reads like a pymavlink message: fields as attributes, get_type(), get_srcSystem());
@@ -128,6 +146,38 @@ class FastLink:
             known.append((mid, rec._src_system, rec._src_component, rec))
             i = end
         return known, bytes(rest)
+
+
+def parse_datagram(mav, data: bytes) -> tuple[list, int]:
+    """pymavlink messages of one datagram, the parser started clean, and the count of bytes left over.
+
+    A UDP datagram carries whole frames: a frame cut short at its end is reported (left over), not
+    kept in the parser to swallow the start of the next datagram.
+    """
+    mav.buf = bytearray()
+    mav.buf_index = 0
+    mav.expected_length = mavlink.HEADER_LEN_V1 + 2
+    msgs = mav.parse_buffer(data) or []
+    return msgs, mav.buf_len()
+
+
+def decode_in_order(fast: "FastLink", mav, data: bytes) -> tuple[list, int]:
+    """Every message of a datagram in the order sent: fast records for the known high-rate messages,
+    pymavlink messages for the rest. Returns (messages, bytes left over)."""
+    known, rest = fast.unpack(data)
+    if not rest:
+        return [rec for _, _, _, rec in known], 0
+    if not known:
+        return parse_datagram(mav, rest)
+    out, leftover = [], 0
+    for item in fast.split(data):
+        if isinstance(item, bytes):
+            msgs, left = parse_datagram(mav, item)
+            out.extend(msgs)
+            leftover += left
+        else:
+            out.append(item)
+    return out, leftover
 
 
 HIL_MESSAGES = (mavlink.MAVLink_hil_sensor_message, mavlink.MAVLink_odometry_message,

@@ -12,7 +12,7 @@ import time
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
-from spider_link.fastlink import HIL_MESSAGES, FastLink
+from spider_link.fastlink import HIL_MESSAGES, FastLink, parse_datagram
 
 from ..estimator import GroundTruthEstimator
 
@@ -78,7 +78,10 @@ class HilClient:
             if not rest:
                 continue
             try:
-                msgs = self.mav.parse_buffer(rest) or []
+                msgs, leftover = parse_datagram(self.mav, rest)
+                if leftover:
+                    self.bad_frames += 1
+                    self.log(f"HIL frame cut short ({leftover} bytes, ignored)")
             except Exception as exc:
                 self.bad_frames += 1
                 self.log(f"unparsable HIL datagram: {exc}")

@@ -15,7 +15,7 @@ def instance() -> int:
 
     Starts at a random offset so test runs side by side rarely race for the same one.
     """
-    return free_instance(start=random.Random(os.getpid()).randrange(10, 60), stop=100)
+    return free_instance(start=random.Random(os.getpid()).randrange(11, 30), stop=40)
 
 
 @pytest.fixture

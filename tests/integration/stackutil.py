@@ -121,8 +121,9 @@ class Proc:
                 seen = len(self.lines[stream])
                 remaining = deadline - time.monotonic()
                 if remaining <= 0:
-                    raise AssertionError(f"{self.name}: no {stream} line matching {pattern!r} after {timeout_s:g} s;"
-                                         f" exit code {self.p.poll()}; {stream} so far:\n" + "\n".join(self.lines[stream]))
+                    raise AssertionError(f"{self.name}: no {stream} line matching {pattern!r} after {timeout_s:g} s; "
+                                         f"exit code {self.p.poll()}; {stream} so far:\n"
+                                         + "\n".join(self.lines[stream]))
                 if self.p.poll() is not None and not any(t.is_alive() for t in self._threads):
                     raise AssertionError(f"{self.name} exited with {self.p.returncode} before printing {pattern!r};"
                                          f" {stream}:\n" + "\n".join(self.lines[stream]))
@@ -235,8 +236,6 @@ class Recorder:
     vel: list[tuple[float, float, float]] = field(default_factory=list)
     sysids: set = field(default_factory=set)
     heartbeat = None
-    disarmed_at_ms: int | None = None     # last LOCAL_POSITION_NED before the first disarm after arming
-    _was_armed: bool = False
 
     def __post_init__(self):
         self.client.handlers.append(self)
@@ -250,10 +249,6 @@ class Recorder:
             self.vel.append((msg.vx, msg.vy, msg.vz))
         elif kind == "HEARTBEAT" and msg.get_srcComponent() == mavlink.MAV_COMP_ID_AUTOPILOT1:
             self.heartbeat = msg
-            if self.armed:
-                self._was_armed = True
-            elif self._was_armed and self.disarmed_at_ms is None and self.t_ms:
-                self.disarmed_at_ms = self.t_ms[-1]
 
     def remove(self) -> None:
         if self in self.client.handlers:
@@ -311,22 +306,24 @@ def land_and_disarm(client: VehicleClient, rec: Recorder, timeout_s: float = 30.
     rec.wait(lambda r: not r.armed and r.alt_m < 0.05, timeout_s, "landed and disarmed")
 
 
-def mission_t0_ms(log, control_dt_ms: int = 5) -> int:
-    """The first control step flown in MISSION mode, from the reference stream's own timestamps.
+def mission_t0_ms(log, dt_ms: int = 5) -> int:
+    """The first control step flown in MISSION mode, found in the position stream's own timestamps.
 
-    It is the first POSITION_TARGET_LOCAL_NED that differs from the one before (on the ground the
-    reference is the resting position; the first mission step moves it to the first item's target).
-    FlightLog.t0_ms should be the same step, but VehicleClient hands over the fast-decoded streams
+    FlightLog.t0_ms should be that step, but VehicleClient hands over the fast-decoded streams
     before the other frames of their datagram, so when the MISSION heartbeat shares a datagram with
     that step's LOCAL_POSITION_NED, t0_ms comes one step late (see
-    test_vehicle_client_keeps_the_order_of_frames_in_a_datagram). Checked against t0_ms here.
+    test_vehicle_client_keeps_the_order_of_frames_in_a_datagram). The first mission step still
+    measures the vehicle at rest (the sample equals the one before); the next one has lifted off.
+    Of t0_ms - dt and t0_ms, the one that fits is t = 0 (with no sample before it, "at rest" means
+    at the origin, where a fresh SITL starts).
     """
-    times = sorted(t for t in log.ref if log.t0_ms is None or t >= log.t0_ms - 10 * control_dt_ms)
-    assert log.t0_ms is not None and times, "the flight never showed the MISSION mode"
-    t0 = next((b for a, b in zip(times, times[1:]) if log.ref[b] != log.ref[a]), None)
-    assert t0 is not None and 0 <= log.t0_ms - t0 <= control_dt_ms, \
-        f"reference first moves at {t0} ms, FlightLog.t0_ms = {log.t0_ms} ms"
-    return t0
+    assert log.t0_ms is not None, "the flight never showed the MISSION mode"
+    pos = dict(zip(log.t_ms, log.pos))
+    for c in (log.t0_ms - dt_ms, log.t0_ms):
+        if c in pos and c + dt_ms in pos and pos[c] == pos.get(c - dt_ms, (0.0, 0.0, 0.0)) != pos[c + dt_ms]:
+            return c
+    raise AssertionError(f"no lift-off right after FlightLog.t0_ms = {log.t0_ms} ms: "
+                         f"{[(t, pos.get(t)) for t in range(log.t0_ms - 2 * dt_ms, log.t0_ms + 2 * dt_ms, dt_ms)]}")
 
 
 def rebased(log, t0_ms: int | None = None) -> list[tuple[int, tuple[float, float, float]]]:

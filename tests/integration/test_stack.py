@@ -70,7 +70,7 @@ def api_url(instance: int) -> str:
 
 
 def other_instance(instance: int, parity_differs: bool = True) -> int:
-    """A second free instance; by default on the other core (the launcher pins instance i to core i mod ncpu)."""
+    """A second free instance, by default of the other parity (a pinned stack takes core i mod ncpu)."""
     tried = {instance}
     while True:
         j = _free_safe_instance(SAFE_INSTANCES[(SAFE_INSTANCES.index(instance) + 1) % len(SAFE_INSTANCES)], tried)
@@ -176,7 +176,8 @@ def test_lockstep_metrics_equal_the_in_process_runner(case, variant, instance, m
     bad = []
     for k in want:
         rel, rel_logged = (abs(v - want[k]) / max(abs(want[k]), 1e-12) for v in (got[k], as_logged[k]))
-        table.append(f"  {k:<20} {got[k]:>14.8g} {want[k]:>14.8g} {rel:>10.2e}   {as_logged[k]:>14.8g} {rel_logged:>10.2e}")
+        table.append(f"  {k:<20} {got[k]:>14.8g} {want[k]:>14.8g} {rel:>10.2e}"
+                     f"   {as_logged[k]:>14.8g} {rel_logged:>10.2e}")
         if not (math.isfinite(got[k]) and (rel <= 1e-3 or abs(got[k] - want[k]) <= 1e-9)):
             bad.append(k)
     print("\n".join(table))
@@ -461,10 +462,7 @@ def test_garbage_from_another_address_does_not_take_the_api_link_away(instance):
         assert len(rec.t_ms) > n, "no LOCAL_POSITION_NED reached the client for 1 s after a garbage datagram"
 
 
-# ---- product bugs found here (strict xfail: they fail today; remove the marker with the fix) -----
-@pytest.mark.xfail(strict=True, reason="product bug: a truncated frame on the HIL port makes the SITL drop the next "
-                                       "world command the autopilot forwards, which was already ACCEPTED "
-                                       "(sitl/hil_server.py HilServer._receive)")
+# ---- regressions of product bugs found by these tests ---------------------------------------------
 def test_truncated_frame_on_the_hil_port_does_not_swallow_a_world_command(instance):
     with OwnStack(instance) as st:
         c = st.client
@@ -488,8 +486,6 @@ def test_a_denied_command_is_reported_with_its_reason(instance):
     assert re.search(r"DENIED \(.*fz", str(refused.value)), str(refused.value)
 
 
-@pytest.mark.xfail(strict=True, reason="product bug: VehicleClient._read hands the fast-decoded streams over before "
-                                       "the other frames of the same datagram (gcs/vehicle_client.py; the sort is a no-op)")
 def test_vehicle_client_keeps_the_order_of_frames_in_a_datagram():
     """The autopilot batches each step's events before that step's streams (gcs.fly's t = 0 relies on it)."""
     from spider_link.fastlink import STREAM_MESSAGES, FastLink

@@ -79,9 +79,3 @@ def test_missing_subcommand_is_a_usage_error():
     with pytest.raises(SystemExit) as exc:
         cli.main([])
     assert exc.value.code == 2
-
-
-def test_multi_process_paper_is_not_available_yet(tmp_path, capsys):
-    assert cli.main(["paper", "--out", str(tmp_path / "p")]) == 2
-    assert "use --in-process" in capsys.readouterr().err
-    assert not (tmp_path / "p").exists()
