@@ -110,16 +110,16 @@ class MissionExecutor:
                 return True
             return False
         if cmd in (NAV_WAYPOINT, NAV_LOITER_TIME):
+            if prog.reached_us is not None:            # holding: the reference is already in place
+                return (t_us - prog.reached_us) >= int(round(item.param1 * 1e6))
             x = ref[0] if math.isnan(item.x) else item.x
             y = ref[1] if math.isnan(item.y) else item.y
             h = ref[2] if math.isnan(item.z) else -item.z
             ref[0], ref[1], ref[2] = x, y, h
             radius = item.param2 if cmd == NAV_WAYPOINT and item.param2 > 0 else params.get("MIS_ACC_RAD")
-            if prog.reached_us is None:
-                dist = math.sqrt((x - pos[0]) ** 2 + (y - pos[1]) ** 2 + (h - altitude) ** 2)
-                if dist <= radius:
-                    prog.reached_us = t_us
-            if prog.reached_us is None:
+            dist = math.sqrt((x - pos[0]) ** 2 + (y - pos[1]) ** 2 + (h - altitude) ** 2)
+            if dist > radius:
                 return False
-            return (t_us - prog.reached_us) >= int(round(item.param1 * 1e6))
+            prog.reached_us = t_us
+            return int(round(item.param1 * 1e6)) <= 0
         raise ValueError(f"mission item {item.seq}: unsupported command {cmd}")

@@ -128,6 +128,7 @@ PARAM_SPECS: tuple[ParamSpec, ...] = _build_specs()
 P = IntEnum("P", [(s.name, i) for i, s in enumerate(PARAM_SPECS)])
 N_PARAMS = len(PARAM_SPECS)
 SPEC_BY_NAME = {s.name: s for s in PARAM_SPECS}
+INDEX_BY_NAME = {s.name: i for i, s in enumerate(PARAM_SPECS)}
 assert all(len(s.name) <= 16 for s in PARAM_SPECS)
 
 
@@ -150,7 +151,7 @@ class ParamStore:
 
     def index(self, name: str) -> int:
         try:
-            return int(P[name])
+            return INDEX_BY_NAME[name]
         except KeyError:
             raise ParamError(f"unknown parameter {name!r}") from None
 

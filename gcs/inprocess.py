@@ -68,15 +68,12 @@ def fly(mission: list[MissionItem], params: ParamStore, perturbation: Perturbati
     t = np.empty(n_max)
     rec_state = np.empty((n_max, 12))
     rec_ref = np.empty((n_max, 4))
-    rec_u = np.empty((n_max, 4))
+    rec_diag = np.empty((n_max, cascade.N_DIAG))
     rec_cmd = np.empty((n_max, 4))
-    rec_att = np.empty((n_max, 2))
-    rec_ka = np.empty((n_max, 6))
-    rec_s = np.empty((n_max, 6))
+    rec_cs = np.empty((n_max, cascade.N_CS))
     rec_seq = np.empty(n_max, dtype=np.int32)
-    ka_idx = np.arange(6) * CS_BLOCK + CS_KA
-    s_idx = np.arange(6) * CS_BLOCK + CS_S
     completed = False
+    executor = stack.mission_executor
     n = 0
     for k in range(n_max):
         t_us = k * control_dt_us
@@ -89,19 +86,20 @@ def fly(mission: list[MissionItem], params: ParamStore, perturbation: Perturbati
         t[k] = t_us * 1e-6
         rec_state[k] = meas
         rec_ref[k] = stack.reference
-        rec_u[k] = stack.diag[cascade.D_U1:cascade.D_U4 + 1]
+        rec_diag[k] = stack.diag
         rec_cmd[k] = cmd
-        rec_att[k] = stack.diag[cascade.D_PHI_REF:cascade.D_THETA_REF + 1]
-        rec_ka[k] = stack.cs[ka_idx]
-        rec_s[k] = stack.cs[s_idx]
-        rec_seq[k] = stack.mission_executor.current_seq if stack.mission_executor else -1
+        rec_cs[k] = stack.cs                  # whole controller state; K_a and s are sliced out below
+        rec_seq[k] = executor.current_seq
         n = k + 1
         if stack.state == State.DISARMED:
             completed = stack.mission_executor is not None and stack.mission_executor.finished
             break
         vehicle.step(cmd, n_sub)
-    return FlightRecord(t[:n], rec_state[:n], rec_ref[:n], rec_u[:n], rec_cmd[:n], rec_att[:n], rec_ka[:n],
-                        rec_s[:n], rec_seq[:n], completed)
+    ka_idx = np.arange(6) * CS_BLOCK + CS_KA
+    s_idx = np.arange(6) * CS_BLOCK + CS_S
+    return FlightRecord(t[:n], rec_state[:n], rec_ref[:n], rec_diag[:n, cascade.D_U1:cascade.D_U4 + 1], rec_cmd[:n],
+                        rec_diag[:n, cascade.D_PHI_REF:cascade.D_THETA_REF + 1], rec_cs[:n, ka_idx],
+                        rec_cs[:n, s_idx], rec_seq[:n], completed)
 
 
 def experiment_params(exp: Experiment, controller: str, variant: str) -> ParamStore:

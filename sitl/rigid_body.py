@@ -148,12 +148,11 @@ def _ground_contact(x: np.ndarray, prm: np.ndarray) -> None:
 
 @njit(cache=True)
 def integrate(x: np.ndarray, motor_cmd: np.ndarray, prm: np.ndarray, t_us: int, n_steps: int, dt_us: int,
-              force_n: np.ndarray, force_start_us: int, force_end_us: int, accel_out: np.ndarray,
-              states_out: np.ndarray) -> np.ndarray:
+              force: np.ndarray, accel_out: np.ndarray, states_out: np.ndarray) -> np.ndarray:
     """Advance n_steps fixed RK4 steps of dt_us from time t_us with motor commands held.
 
-    The external force force_n [N, NED] acts on steps whose start time lies in
-    [force_start_us, force_end_us). Returns the new state (x is not modified) and writes into
+    force = (fx, fy, fz [N, NED], start_us, end_us): the external force acts on steps whose start
+    time lies in [start_us, end_us). Returns the new state (x is not modified) and writes into
     accel_out the NED acceleration at the end (what an accelerometer feels, with the ground's
     normal force: zero while resting on the ground), and into states_out[k] (if it has rows) the
     state after step k, for the 1 kHz telemetry.
@@ -161,6 +160,9 @@ def integrate(x: np.ndarray, motor_cmd: np.ndarray, prm: np.ndarray, t_us: int, 
     dt = dt_us * 1e-6
     w_cmd = commanded_rotor_speed(motor_cmd)
     zero = np.zeros(3)
+    force_n = force[0:3]
+    force_start_us = force[3]
+    force_end_us = force[4]
     y = x.copy()
     if prm[P_TAU] <= 0.0:
         y[12:16] = w_cmd

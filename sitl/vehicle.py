@@ -60,7 +60,7 @@ class Vehicle:
         self.state = initial_state() if state is None else np.array(state, dtype=float)
         self.time_us = 0
         self.motor_cmd = np.zeros(4)
-        self.disturbance: ForceDisturbance | None = None
+        self.set_disturbance(None)
         self._accel_ned = np.zeros(3)
         self.record_substeps = False          # keep every physics step's state (telemetry)
         self.substates = np.zeros((64, 16))
@@ -74,6 +74,9 @@ class Vehicle:
 
     def set_disturbance(self, disturbance: ForceDisturbance | None) -> None:
         self.disturbance = disturbance
+        d = disturbance
+        # (fx, fy, fz, start_us, end_us) as the compiled integrator reads it (times exact below 2^53 us)
+        self._force = np.zeros(5) if d is None else np.array([*d.force_n, d.start_us, min(d.end_us, 2**53)], float)
 
     def applied_force_n(self) -> np.ndarray:
         d = self.disturbance
@@ -87,14 +90,9 @@ class Vehicle:
         With record_substeps, substates[k] holds the state after step k (k < n_steps)."""
         if self.record_substeps and n_steps > self.substates.shape[0]:
             self.substates = np.zeros((n_steps, 16))
-        self.motor_cmd = np.asarray(motor_cmd, dtype=float)
-        d = self.disturbance
-        if d is None:
-            force, start, end = np.zeros(3), NEVER_US, NEVER_US
-        else:
-            force, start, end = np.array(d.force_n), d.start_us, d.end_us
+        self.motor_cmd = motor_cmd if type(motor_cmd) is np.ndarray else np.asarray(motor_cmd, dtype=float)
         self.state = integrate(self.state, self.motor_cmd, self._packed, self.time_us, n_steps,
-                               self.physics_dt_us, force, start, end, self._accel_ned,
+                               self.physics_dt_us, self._force, self._accel_ned,
                                self.substates if self.record_substeps else _NO_ROWS)
         self.time_us += n_steps * self.physics_dt_us
         return self.state
