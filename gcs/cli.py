@@ -403,8 +403,13 @@ def _cmd_replay(args) -> int:
     if not args.fast and not args.speed > 0:
         print("spider-gcs replay: --speed must be > 0", file=sys.stderr)
         return 2
+    from .telemetry.logfile import TruncatedLogError
     try:
         r = replay(args.file, None if args.fast else args.speed, args.keys, args.zenoh_connect, instance=args.instance)
+    except TruncatedLogError as exc:
+        print(f"spider-gcs replay: {exc}; run 'spider-gcs log recover {args.file} OUT.mcap' and replay OUT.mcap",
+              file=sys.stderr)
+        return 1
     except (BusUnavailable, OSError, ValueError) as exc:
         print(f"spider-gcs replay: {exc}", file=sys.stderr)
         return 1
@@ -422,10 +427,15 @@ def _add_report(sub) -> None:
 
 def _cmd_report(args) -> int:
     from .experiments import load_experiment
+    from .telemetry.logfile import TruncatedLogError
     from .telemetry.report import write_report
     try:
         exp = load_experiment(args.experiment) if args.experiment else None
         r = write_report(args.file, args.out, exp)
+    except TruncatedLogError as exc:
+        print(f"spider-gcs report: {exc}; run 'spider-gcs log recover {args.file} OUT.mcap' and report OUT.mcap",
+              file=sys.stderr)
+        return 1
     except (OSError, ValueError) as exc:
         print(f"spider-gcs report: {exc}", file=sys.stderr)
         return 1

@@ -16,7 +16,7 @@ import zenoh
 
 from spider_bus import default_endpoint, open_session
 
-from .logfile import iter_raw
+from .logfile import MAGIC, TruncatedLogError, iter_raw
 
 _INSTANCE = re.compile(r"^spider/\d+/")
 
@@ -35,6 +35,16 @@ def _filter(keys):
     return keep
 
 
+def _finalised(path) -> bool:
+    """Ends with the MCAP closing magic (the full check happens while reading)."""
+    with open(path, "rb") as f:
+        f.seek(0, 2)
+        if f.tell() < 2 * len(MAGIC):
+            return False
+        f.seek(-len(MAGIC), 2)
+        return f.read() == MAGIC
+
+
 def replay(in_path, speed: float | None = None, keys=None, connect: str | None = None, *,
            instance: int | None = None, session=None, allow_truncated: bool = False) -> dict:
     """Publish the messages of ``in_path`` on the router at ``connect``.
@@ -47,6 +57,10 @@ def replay(in_path, speed: float | None = None, keys=None, connect: str | None =
     """
     if speed is not None and not speed > 0:
         raise ValueError(f"speed must be > 0 or None, got {speed!r}")
+    if not allow_truncated and not _finalised(in_path):
+        # refuse before publishing anything (iter_raw would only notice after the last readable chunk)
+        raise TruncatedLogError(f"{in_path}: not a finalised MCAP file (no footer); "
+                                "gcs.telemetry.logfile.recover() salvages it")
     keep = _filter(keys)
     endpoint = connect or default_endpoint(0)
     own = session is None

@@ -83,12 +83,13 @@ def wait_no_processes(instance: int, timeout_s: float = 10.0) -> dict[int, str]:
 class Proc:
     """Popen with stdout and stderr read line by line on threads, so waits on output are bounded."""
 
-    def __init__(self, args: list[str], name: str | None = None, cpu: int | None = None, env=None):
+    def __init__(self, args: list[str], name: str | None = None, cpu: int | None = None, env=None, cwd=None):
+        """cwd: working directory of the child (default: the repository root)."""
         self.name = name or os.path.basename(args[0])
         self.args = args
         self.lines: dict[str, list[str]] = {"stdout": [], "stderr": []}
         self._cond = threading.Condition()
-        self.p = subprocess.Popen(args, cwd=ROOT, env=dict(os.environ, PYTHONUNBUFFERED="1", **(env or {})),
+        self.p = subprocess.Popen(args, cwd=ROOT if cwd is None else cwd, env=dict(os.environ, PYTHONUNBUFFERED="1", **(env or {})),
                                   stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, bufsize=1,
                                   preexec_fn=_child_setup(cpu))
         self.pid = self.p.pid
