@@ -486,18 +486,11 @@ def assert_clean_refusal(res: subprocess.CompletedProcess, command: str) -> None
     assert res.stderr.startswith(f"spider-gcs {command}:") and "log recover" in res.stderr, res.stderr
 
 
-@pytest.mark.xfail(strict=True, reason="product bug: gcs.cli._cmd_report catches OSError/ValueError only, so the "
-                                       "TruncatedLogError (an McapError) of a capture that was never finalised "
-                                       "escapes as a traceback instead of pointing to `spider-gcs log recover`")
 def test_report_of_a_truncated_capture_is_a_clean_error(truncated, tmp_path):
     res = run([SPIDER_GCS, "report", str(truncated), "--out", str(tmp_path / "rep")], timeout_s=60, cwd=tmp_path)
     assert_clean_refusal(res, "report")
 
 
-@pytest.mark.xfail(strict=True, reason="product bug: gcs.telemetry.replay.replay reads the file lazily, so a "
-                                       "capture that was never finalised is published up to its last complete "
-                                       "chunk and then the TruncatedLogError escapes gcs.cli._cmd_replay as a "
-                                       "traceback (it catches BusUnavailable/OSError/ValueError only)")
 def test_replay_of_a_truncated_capture_is_a_clean_error(truncated, tmp_path):
     ep = f"tcp/127.0.0.1:{free_port()}"
     router = start_router(ep)
