@@ -422,6 +422,8 @@ def _add_report(sub) -> None:
     p.add_argument("file", help="a capture (.mcap)")
     p.add_argument("--out", required=True, metavar="DIR")
     p.add_argument("--experiment", default=None, help="evaluate as this paper experiment (e.g. missions/paper/square.json)")
+    p.add_argument("--instance", "-i", type=int, default=None,
+                   help="the vehicle to report when the capture holds several (default: the only one)")
     p.set_defaults(func=_cmd_report)
 
 
@@ -431,7 +433,7 @@ def _cmd_report(args) -> int:
     from .telemetry.report import write_report
     try:
         exp = load_experiment(args.experiment) if args.experiment else None
-        r = write_report(args.file, args.out, exp)
+        r = write_report(args.file, args.out, exp, instance=args.instance)
     except TruncatedLogError as exc:
         print(f"spider-gcs report: {exc}; run 'spider-gcs log recover {args.file} OUT.mcap' and report OUT.mcap",
               file=sys.stderr)

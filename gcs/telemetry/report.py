@@ -23,10 +23,14 @@ AXES = ("X", "Y", "Z", "ROLL", "PITCH", "YAW")
 def record_from_capture(path, instance: int | None = None, allow_truncated: bool = False) -> FlightRecord:
     """The flight in a capture as a FlightRecord (positions and angles as the autopilot measured them)."""
     control, state_by_t = [], {}
+    seen: set[str] = set()
     for topic, _schema, _log_time, msg in read_messages(path, allow_truncated=allow_truncated):
         parts = topic.split("/")
         if len(parts) != 4 or (instance is not None and parts[1] != str(instance)):
             continue
+        seen.add(parts[1])
+        if len(seen) > 1:
+            raise ValueError(f"{path}: holds vehicles {sorted(seen)}; choose one with --instance")
         kind = f"{parts[2]}/{parts[3]}"
         if kind == "autopilot/control":
             control.append(msg)
@@ -87,7 +91,8 @@ def flight_indexes(rec: FlightRecord) -> dict[str, dict[str, float]]:
     }
 
 
-def write_report(path, out_dir, experiment: Experiment | None = None, allow_truncated: bool = False) -> dict:
+def write_report(path, out_dir, experiment: Experiment | None = None, allow_truncated: bool = False,
+                 instance: int | None = None) -> dict:
     """Markdown and PNG report of one capture; returns the indexes."""
     import matplotlib
     matplotlib.use("Agg")
@@ -95,7 +100,7 @@ def write_report(path, out_dir, experiment: Experiment | None = None, allow_trun
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    rec = record_from_capture(path, allow_truncated=allow_truncated)
+    rec = record_from_capture(path, instance=instance, allow_truncated=allow_truncated)
     indexes = flight_indexes(rec)
     exp_metrics = evaluate(experiment.metrics, rec.samples()) if experiment else None
     t = rec.t_s
