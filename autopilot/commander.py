@@ -23,6 +23,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from . import cascade
 from .mission import MissionExecutor, WorldCommand
@@ -34,6 +35,7 @@ from .params import (
 )
 
 MOTOR_IDLE_CMD = 10.0
+BUMPLESS_TAU_S = 0.2        # time constant of the per-axis command average a bumpless transfer matches
 ON_GROUND_ALT_M = 0.02
 ON_GROUND_VZ_M_S = 0.05
 
@@ -83,8 +85,15 @@ class Event:
 _AXIS_LAW_PARAM = ("POS_CTRL", "POS_CTRL", "ALT_CTRL", "ATT_CTRL", "ATT_CTRL", "ATT_CTRL")   # per axis, AXES order
 _LAW_OF_PREFIX = {"PID": LAW_PID, "SMC": LAW_SMC, "MASMC": LAW_MASMC}
 # gain name -> (axis, law whose gain it is); MASMC also uses the SMC_ gains of its axis
-_GAIN_OWNER = {f"{sfx.split('_', 1)[0]}_{axis_name}_{sfx.split('_', 1)[1]}": (axis, _LAW_OF_PREFIX[sfx.split('_', 1)[0]])
-               for axis, axis_name in enumerate(AXES) for sfx in AXIS_SUFFIXES}
+_GAIN_OWNER = {f"{law}_{axis_name}_{gain}": (axis, _LAW_OF_PREFIX[law])
+               for axis, axis_name in enumerate(AXES) for law, gain in (sfx.split("_", 1) for sfx in AXIS_SUFFIXES)}
+
+
+@njit(cache=True)
+def _average_commands(avg: np.ndarray, cs: np.ndarray, alpha: float) -> None:
+    """One step of the per-axis exponential average of the laws' commands (cs[CS_OUT] of each axis)."""
+    for axis in range(avg.shape[0]):
+        avg[axis] += alpha * (cs[axis * CS_BLOCK + CS_OUT] - avg[axis])
 
 
 def _solve_surface(r: float, k: float, eta: float, phi: float) -> float:
@@ -101,26 +110,26 @@ def _solve_surface(r: float, k: float, eta: float, phi: float) -> float:
     return (r - math.copysign(k, r)) / eta
 
 
-def _bumpless_integrator(law: int, g: np.ndarray, gbase: int, cs: np.ndarray, base: int) -> None:
-    """Re-initialise one axis's integrator so that `law` with gains g reproduces the axis's last command
-    (FlightStack.set_param gives the formulas)."""
-    a, e, e_dot = cs[base + CS_OUT], cs[base + CS_E], cs[base + CS_EDOT]
+def _bumpless_integrator(law: int, g: np.ndarray, gbase: int, cs: np.ndarray, base: int, a: float) -> float:
+    """The integrator value with which `law` (gains g) gives the command a at the axis's last error and error
+    rate (FlightStack.set_param gives the formulas); the present value when the law has no integrator."""
+    e, e_dot = cs[base + CS_E], cs[base + CS_EDOT]
     if law == LAW_PID:
         ki, lim = g[gbase + PID_KI], g[gbase + PID_ILIM]
         if ki <= 0.0:
-            return
+            return cs[base + CS_INT]
         integral = (a - g[gbase + PID_KP] * e - g[gbase + PID_KD] * e_dot) / ki
     else:
         kp, ki, kd = g[gbase + SMC_KP], g[gbase + SMC_KI], g[gbase + SMC_KD]
         lim = g[gbase + SMC_ILIM]
         if ki <= 0.0:
-            return
+            return cs[base + CS_INT]
         winding = cs[base + CS_SAT] * e > 0.0
         i_dot = e if (abs(e) < g[gbase + SMC_IBAND] and not winding) else 0.0
         k_sw = cs[base + CS_KA] if law == LAW_MASMC else g[gbase + SMC_EPS]
         s = _solve_surface(kd * a - kp * e_dot - ki * i_dot, k_sw, g[gbase + SMC_ETA], g[gbase + SMC_PHI])
         integral = (s - kp * e - kd * e_dot) / ki
-    cs[base + CS_INT] = min(max(integral, -lim), lim)
+    return min(max(integral, -lim), lim)
 
 
 def _single_item(command: int, z: float = math.nan) -> MissionItem:
@@ -147,6 +156,12 @@ class FlightStack:
         self.disarm_at_us: int | None = None
         self.events: list[Event] = []
         self.current_item = 0                 # where a mission start begins (MISSION_SET_CURRENT, pause)
+        self.command_avg = np.zeros(cascade.N_AXES)   # per-axis command, averaged (bumpless transfer)
+        self._avg_alpha = min(1.0, self.control_dt_us * 1e-6 / BUMPLESS_TAU_S)
+        self._bleed = np.zeros(cascade.N_AXES)        # per-step integrator slide after a transfer ...
+        self._bleed_left = np.zeros(cascade.N_AXES, dtype=np.int64)   # ... for this many more steps
+        self._bleed_n = max(1, int(round(BUMPLESS_TAU_S * 1e6 / self.control_dt_us)))
+        self._sliding = 0                              # steps until every slide is done
 
     # ---- commands (each raises Refused with a reason) -------------------------------------------
     def arm(self) -> None:
@@ -236,6 +251,14 @@ class FlightStack:
                         I = (s - KP e - KD e_dot) / KI,  k = EPS (SMC) or K_a (MASMC), i_dot as the law has it
         so the command continues from where it was (it then moves only as e and e_dot move, O(dt) a step) and
         u1..u4, which the cascade computes from the commands through the nominal model, have no jump either.
+        When the old law was SMC or MASMC, the integrator then slides linearly, over BUMPLESS_TAU_S, to the
+        value that matches the old command's recent mean (`command_avg`, an exponential average with that
+        time constant): a sliding-mode law chatters (MASMC's altitude command spreads by ~0.15 m/s^2 in a
+        perturbed hover), and a new law started on one chattering sample would hold that offset in its
+        integrator and take seconds to unwind it (a few cm of altitude). So the command is continuous at
+        the switch and on the old law's mean 0.2 s later. (During a fast transient the mean lags the
+        command by about BUMPLESS_TAU_S; gain changes, and switches from PID, which does not chatter, match
+        the last command only.)
         A law switched to MASMC starts K_a at its threshold K_m = SMC_<A>_EPS (eq. 47's start); an axis whose
         law did not change keeps its K_a. Limits: the integrator stays clamped to +-ILIM and a law with KI = 0
         has no integrator to absorb the difference, so there the jump is only reduced as far as the clamp
@@ -254,7 +277,14 @@ class FlightStack:
                 self.cs[base + CS_KA] = g[axis * AXIS_BLOCK + SMC_EPS]
             own_gain = _GAIN_OWNER.get(name) in ((axis, law), (axis, LAW_SMC if law == LAW_MASMC else None))
             if flying and (switched or own_gain):
-                _bumpless_integrator(law, g, axis * AXIS_BLOCK, self.cs, base)
+                now = _bumpless_integrator(law, g, axis * AXIS_BLOCK, self.cs, base, self.cs[base + CS_OUT])
+                self.cs[base + CS_INT] = now
+                self._bleed_left[axis] = 0
+                if switched and old_laws[axis] != LAW_PID:            # from a chattering law: slide to its mean
+                    mean = _bumpless_integrator(law, g, axis * AXIS_BLOCK, self.cs, base,
+                                                float(self.command_avg[axis]))
+                    self._bleed[axis] = (mean - now) / self._bleed_n
+                    self._bleed_left[axis] = self._sliding = self._bleed_n
         return value
 
     # ---- the control step -----------------------------------------------------------------------
@@ -278,8 +308,14 @@ class FlightStack:
             if self.state == State.ARMED:
                 return self.motor_cmd
         dt = self.control_dt_us * 1e-6
+        if self._sliding:
+            sliding = self._bleed_left > 0
+            self.cs[CS_INT::CS_BLOCK] += np.where(sliding, self._bleed, 0.0)
+            self._bleed_left[sliding] -= 1
+            self._sliding -= 1
         self.motor_cmd = cascade.cascade_update(measurement, self.reference, self.params.values, self.cs, dt,
                                                 self.motor_cmd, self.diag)
+        _average_commands(self.command_avg, self.cs, self._avg_alpha)
         return self.motor_cmd
 
     # ---- internals ------------------------------------------------------------------------------
@@ -288,14 +324,15 @@ class FlightStack:
         before = len(ex.reached)
         seq_before = ex.current_seq
         ex.update(t_us, self.control_dt_us * 1e-6, m[0:3], self._on_ground(), self.reference, self.params)
-        if self.state == State.MISSION:
+        if self.state == State.MISSION and len(ex.reached) != before:
             for seq in ex.reached[before:]:
                 self.events.append(Event("reached", seq))
             if ex.current_seq != seq_before:
                 self.events.append(Event("mission_current", ex.current_seq))
-        for wc in ex.world_commands:
-            self.events.append(Event("world", wc))
-        ex.world_commands.clear()
+        if ex.world_commands:
+            for wc in ex.world_commands:
+                self.events.append(Event("world", wc))
+            ex.world_commands.clear()
         if ex.finished:
             self.executor = None
             if ex is self.mission_executor:
@@ -314,11 +351,17 @@ class FlightStack:
     def _idle_on_ground(self, m: np.ndarray) -> None:
         self.reference[:] = (m[0], m[1], -m[2], m[8])
         cascade.reset(self.cs, self.params.values)
+        self.command_avg[:] = 0.0
+        self._bleed_left[:] = 0
+        self._sliding = 0
         self.motor_cmd = np.full(4, MOTOR_IDLE_CMD)
 
     def _run(self, state: State, executor: MissionExecutor, first: int = 0) -> None:
         if self.state == State.ARMED:
             cascade.reset(self.cs, self.params.values)
+            self.command_avg[:] = 0.0
+            self._bleed_left[:] = 0
+            self._sliding = 0
             m = self.measurement
             self.reference[:] = (m[0], m[1], -m[2], m[8])
         self.disarm_at_us = None

@@ -8,8 +8,8 @@ the number of frames, from which the real-time factor and the cost of one lockst
 (a sensor frame out, its actuator answer back, one control step and five physics steps) follow.
 Medians are printed; these machines are shared and noisy, so compare ratios within one run.
 
-Configurations: the default (SITL and autopilot busy-poll each other on two cores), `--pin`
-(both on one core, blocking), each without telemetry and with the default capture (Zenoh 1 kHz
+Configurations: the default (SITL and autopilot on one core, blocking), `--spin` (they
+busy-poll each other on two cores), each without telemetry and with the default capture (Zenoh 1 kHz
 state + 200 Hz control and sensors, MCAP). --paper also times `spider-gcs paper` through the stack.
 """
 from __future__ import annotations
@@ -28,10 +28,10 @@ ROOT = Path(__file__).resolve().parent.parent
 EXIT_LINE = re.compile(r"spider-sitl: exit: (\d+) frames, sim ([\d.]+) s in ([\d.]+) s wall")
 
 CONFIGS = (
-    ("two cores, busy-poll, no telemetry", ["--no-telemetry", "--no-log"]),
-    ("one core, blocking, no telemetry", ["--pin", "--no-telemetry", "--no-log"]),
-    ("two cores, busy-poll, capture", []),
-    ("one core, blocking, capture", ["--pin"]),
+    ("two cores, busy-poll, no telemetry", ["--spin", "--no-telemetry", "--no-log"]),
+    ("one core, blocking, no telemetry", ["--no-telemetry", "--no-log"]),
+    ("two cores, busy-poll, capture", ["--spin"]),
+    ("one core, blocking, capture", []),
 )
 
 

@@ -67,10 +67,9 @@ def _add_stack_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--perturb", default=None, help="SITL process perturbation, e.g. thrust=1.3,torque=1.3")
     p.add_argument("--seed", type=int, default=0, help="SITL sensor noise seed")
     p.add_argument("--params", default=None, help="autopilot parameter file (MAVProxy 'param save' format)")
-    p.add_argument("--pin", action="store_true",
-                   help="lockstep: pin SITL and autopilot to one core instead of busy-polling on two")
-    p.add_argument("--spin-us", type=float, default=300.0,
-                   help="lockstep: SITL and autopilot busy-poll this long for each other before blocking")
+    p.add_argument("--spin", action="store_true",
+                   help="lockstep: SITL and autopilot on two cores busy-polling for each other (fastest alone, "
+                        "starves other processes) instead of sharing one core")
     p.add_argument("--zenoh-connect", default=None, metavar="ENDPOINT",
                    help="join this Zenoh router (e.g. a zenohd) instead of embedding one on tcp/127.0.0.1:7447+i")
     p.add_argument("--no-telemetry", action="store_true", help="no Zenoh telemetry (no router, no capture)")
@@ -79,8 +78,8 @@ def _add_stack_options(p: argparse.ArgumentParser) -> None:
 def _stack_config(args):
     from .launcher import StackConfig
     return StackConfig(instance=args.instance, controller=args.controller, realtime=args.realtime, speed=args.speed,
-                       perturb=args.perturb, seed=args.seed, params_file=args.params, pin_cpu=args.pin,
-                       spin_us=args.spin_us, telemetry=not args.no_telemetry,
+                       perturb=args.perturb, seed=args.seed, params_file=args.params, pin_cpu=not args.spin,
+                       spin_us=300.0 if args.spin else 0.0, telemetry=not args.no_telemetry,
                        zenoh_connect=args.zenoh_connect)
 
 

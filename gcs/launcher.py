@@ -6,9 +6,11 @@ short-lived listener that is closed again once the vehicle's heartbeat says it h
 (MAV_STATE_STANDBY), so the user's MAVSDK or script can bind it afterwards.
 
 In lockstep the two processes alternate, and waking a blocked process on the other core costs
-~35 us here. By default each busy-polls for the other's answer for up to 300 us before blocking
-(measured: square flight 47-56x real time); `pin_cpu` instead puts both on core (i mod ncpu)
-without polling (36-40x), which leaves the other core free.
+~35 us here. By default both are pinned to core (i mod ncpu) and block (square flight 36-40x real
+time), which leaves the other core to the ground side: scripts, the capture. With `spin_us` and
+no pinning, each busy-polls for the other's answer for that long on two cores (47-56x without
+telemetry), but starves any other Python process on the machine (a client in the same machine
+measured 4x), so it is for benchmarks and headless runs.
 """
 from __future__ import annotations
 
@@ -86,8 +88,8 @@ class StackConfig:
     params_file: str | None = None
     sitl_args: list[str] = field(default_factory=list)
     autopilot_args: list[str] = field(default_factory=list)
-    pin_cpu: bool = False         # lockstep: both processes on one core, no busy-polling
-    spin_us: float = 300.0        # lockstep on separate cores: busy-poll this long before blocking
+    pin_cpu: bool = True          # lockstep: both processes on one core, blocking
+    spin_us: float = 0.0          # lockstep unpinned: busy-poll this long before blocking (e.g. 300)
     zenoh_connect: str | None = None     # join this router instead of embedding one
     telemetry: bool = True               # Zenoh telemetry from both processes
 

@@ -8,7 +8,7 @@ time. Protocol timeouts (mission upload) are wall-clock time, as the ground stat
 
 What each protocol does here, with the section of mavlink.io's developer guide it follows:
 
-Heartbeat and links ("Heartbeat/Connection Protocol", "Multiple Ground Stations"):
+Heartbeat and links ("Heartbeat/Connection Protocol": "HEARTBEAT Broadcast Frequency", "Connecting to a GCS"):
   HEARTBEAT at 1 Hz (sim time; 1 Hz wall clock before the simulation runs): MAV_TYPE_QUADROTOR,
   MAV_AUTOPILOT_PX4, PX4 custom modes (commander.py), system_status BOOT until sensor data arrive,
   STANDBY on the ground, ACTIVE in flight. A ground station is known by its traffic: every address
@@ -50,8 +50,9 @@ Missions ("Mission Protocol"):
   1500 ms, mission items 250 ms, at most 5 retries): every item request is re-sent after 250 ms
   without the item, at most 5 times; the upload is then cancelled with MISSION_ACK
   MAV_MISSION_OPERATION_CANCELLED and the old mission kept. 250 ms x (1 + 5) = 1.5 s, the default
-  timeout, from the last item heard to the cancel. A MISSION_ACK from the uploader during an upload
-  cancels it ("Canceling Operations"): back to idle, old mission kept. MISSION_ACK results
+  timeout, from the last item heard to the cancel. A MISSION_ACK error from the uploader during an upload
+  cancels it ("Canceling Operations"): back to idle, old mission kept. (An ACCEPTED MISSION_ACK
+  ends a download and leaves an upload alone.) MISSION_ACK results
   ("Errors/Completion"): ACCEPTED; NO_SPACE for a count above MISSION_CAPACITY; UNSUPPORTED for an
   unsupported command or for the geofence and rally mission types (this vehicle has neither, and
   AUTOPILOT_VERSION does not claim MISSION_FENCE/MISSION_RALLY); UNSUPPORTED_FRAME; INVALID_PARAM1..7
@@ -95,11 +96,15 @@ Commands ("Command Protocol"):
   GET_HOME_POSITION, and the vehicle's MAV_CMD_USER_1 / USER_2 (DESIGN.md). AUTOPILOT_VERSION
   claims exactly what is implemented: MISSION_FLOAT, MISSION_INT, COMMAND_INT,
   PARAM_ENCODE_BYTEWISE, MAVLINK2; flight_sw_version = the package version (major.minor.patch,
-  type dev).
+  type dev). REQUEST_DATA_STREAM (deprecated; MAVProxy and Mission Planner send it) sets the rate
+  of a group of streams on the requester's link, as ArduPilot does.
+
+SPIDER_GCS_DEBUG=1 in the environment logs every message received (but HEARTBEAT) to stderr.
 """
 from __future__ import annotations
 
 import math
+import os
 import socket
 import struct
 import sys
@@ -126,7 +131,7 @@ EARTH_RADIUS_M = 6378137.0
 MISSION_CAPACITY = 512       # items; MISSION_COUNT above it is answered MAV_MISSION_NO_SPACE
 OUTBOX_MAX_BYTES = 1200      # one datagram stays below a 1500-byte MTU
 OUTBOX_MAX_AGE_S = 0.002     # wall clock: a queued frame waits at most this long
-PEER_TIMEOUT_S = 10.0        # wall clock: a peer silent this long stops receiving streams
+PEER_TIMEOUT_S = 5.0         # wall clock: a peer silent this long (5 heartbeats at 1 Hz) stops receiving streams
 ITEM_TIMEOUT_S = 0.25        # mission protocol: re-request an item after this (wall clock)
 ITEM_RETRIES = 5             # mission protocol: then cancel the upload
 CMD_RETRY_WINDOW_S = 3.0     # command protocol: a re-send within this is the same command
@@ -161,11 +166,20 @@ DEFAULT_STREAMS_US = {
     mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED: 20_000,
     mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 100_000,
 }
+# REQUEST_DATA_STREAM groups (deprecated, but what MAVProxy and Mission Planner send), after ArduPilot's.
+DATA_STREAM_GROUPS = {
+    mavlink.MAV_DATA_STREAM_EXTENDED_STATUS: (mavlink.MAVLINK_MSG_ID_SYS_STATUS, mavlink.MAVLINK_MSG_ID_MISSION_CURRENT,
+                                              mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE),
+    mavlink.MAV_DATA_STREAM_RAW_CONTROLLER: (mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED,),
+    mavlink.MAV_DATA_STREAM_POSITION: (mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
+                                       mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED),
+    mavlink.MAV_DATA_STREAM_EXTRA1: (mavlink.MAVLINK_MSG_ID_ATTITUDE,),
+    mavlink.MAV_DATA_STREAM_EXTRA3: (mavlink.MAVLINK_MSG_ID_SYSTEM_TIME, mavlink.MAVLINK_MSG_ID_HOME_POSITION),
+}
 # Messages REQUEST_MESSAGE can ask for once (the streams and these).
 ONE_SHOT_MESSAGES = frozenset(DEFAULT_STREAMS_US) | {mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION}
 
-import os as _os
-_DEBUG = bool(_os.environ.get("SPIDER_GCS_DEBUG"))
+_DEBUG = bool(os.environ.get("SPIDER_GCS_DEBUG"))    # log every message received but HEARTBEAT
 Fast = namedtuple("Fast", "cls values")      # a message the fast codec packs
 
 
@@ -430,8 +444,10 @@ class GcsLink:
     def _sys_status(self):
         st = self.stack
         sensors = (mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL |
-                   mavlink.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE | mavlink.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION |
-                   mavlink.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL | mavlink.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL |
+                   mavlink.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE |
+                   mavlink.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION |
+                   mavlink.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL |
+                   mavlink.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL |
                    mavlink.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS | mavlink.MAV_SYS_STATUS_PREARM_CHECK)
         health = sensors
         if st.measurement is None or self._hil_silent():
@@ -624,11 +640,13 @@ class GcsLink:
 
     # ---- commands -------------------------------------------------------------------------------
     def _ack(self, msg, lk: Link, addr, result: int, text: str | None = None) -> None:
-        self._reply(lk, addr, self.mav.command_ack_encode(msg.command, result, 0, 0, msg.get_srcSystem(),
-                                                          msg.get_srcComponent()))
+        """COMMAND_ACK to the sender; the reason, if any, goes out as STATUSTEXT first, so that a client
+        acting on the ACK (raising on a refusal, say) already has it."""
         if text:
             self.statustext(text, mavlink.MAV_SEVERITY_WARNING if result != mavlink.MAV_RESULT_ACCEPTED
                             else mavlink.MAV_SEVERITY_INFO)
+        self._reply(lk, addr, self.mav.command_ack_encode(msg.command, result, 0, 0, msg.get_srcSystem(),
+                                                          msg.get_srcComponent()))
 
     def _on_command_long(self, msg, lk, addr):
         self._command(msg, lk, addr, (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6,
@@ -777,6 +795,20 @@ class GcsLink:
             link.next_any_due_us = 0
         self._next_any_due_us = 0
         return mavlink.MAV_RESULT_ACCEPTED
+
+    def _on_request_data_stream(self, msg, lk, addr):
+        """REQUEST_DATA_STREAM (deprecated; MAVProxy sends it at connect): the group's streams on this link at
+        req_message_rate Hz of sim time, or off (start_stop 0 or rate 0). MAV_DATA_STREAM_ALL = every group."""
+        if msg.req_stream_id == mavlink.MAV_DATA_STREAM_ALL:
+            ids = [i for group in DATA_STREAM_GROUPS.values() for i in group]
+        else:
+            ids = list(DATA_STREAM_GROUPS.get(msg.req_stream_id, ()))
+        on = msg.start_stop and msg.req_message_rate > 0
+        for msg_id in ids:
+            lk.streams_us[msg_id] = max(int(1e6 / msg.req_message_rate), MIN_STREAM_INTERVAL_US) if on else -1
+            lk.next_due_us[msg_id] = 0
+        lk.next_any_due_us = 0
+        self._next_any_due_us = 0
 
     def _message_interval(self, lk: Link, msg_id: float):
         """MESSAGE_INTERVAL: the link's interval, -1 when off, 0 when the message is not available."""
@@ -1037,9 +1069,10 @@ class GcsLink:
         self._send_item(msg, lk, addr, False)
 
     def _on_mission_ack(self, msg, lk, addr):
-        """The end of a download; during an upload, the uploader cancelling it."""
+        """The end of a download (ACCEPTED); during an upload, an error from the uploader cancels it."""
         up = self.upload
-        if up is not None and (msg.get_srcSystem(), msg.get_srcComponent()) == up.peer and addr == up.addr:
+        if (up is not None and msg.type != mavlink.MAV_MISSION_ACCEPTED
+                and (msg.get_srcSystem(), msg.get_srcComponent()) == up.peer and addr == up.addr):
             self.upload = None
             self.log(f"mission upload cancelled by the ground station at item {len(up.items)} "
                      f"({mission_result_name(msg.type)}); the old mission is kept")

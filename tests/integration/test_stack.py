@@ -357,7 +357,8 @@ def test_disturbance_command_moves_the_hovering_vehicle_and_bad_values_are_denie
         # out of range: DENIED, with a reason, and nothing applied
         with pytest.raises(LinkError, match="DENIED"):
             client.command(MAV_CMD_USER_1, 0.0, 0.0, 5.0, 1.0)
-        client.wait_for(lambda m: m.get_type() == "STATUSTEXT" and "fz" in m.text, 2.0, "the reason of the refusal")
+        # the STATUSTEXT with the reason comes just before the COMMAND_ACK (mavlink.io: operator messages)
+        assert any("fz" in t for t in client.texts[-3:]), client.texts[-3:]
         assert client.command(MAV_CMD_USER_1, 0.0, 0.0, 5.0, 1.0, accept=ALL_RESULTS) == mavlink.MAV_RESULT_DENIED
         t_denied = rec.t_s
         rec.wait_sim(1.5, 10.0)
@@ -477,8 +478,6 @@ def test_truncated_frame_on_the_hil_port_does_not_swallow_a_world_command(instan
     assert m and int(m.group(1)) == 1, err
 
 
-@pytest.mark.xfail(strict=True, reason="product bug: GcsLink._ack sends the COMMAND_ACK before the STATUSTEXT that "
-                                       "says why, so VehicleClient.command names the previous text as the reason")
 def test_a_denied_command_is_reported_with_its_reason(instance):
     with OwnStack(instance) as st:
         with pytest.raises(LinkError) as refused:

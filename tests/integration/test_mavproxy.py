@@ -1,0 +1,220 @@
+"""The real MAVProxy (mavproxy.py) drives the vehicle unchanged, over the ground-station link.
+
+MAVProxy runs non-interactively through a stdin pipe (its --cmd runs before the link is up, and
+--non-interactive does not read stdin at all); its stdout is read on a thread so every wait is
+bounded, and closing stdin ends it (killed if it does not). The autopilot is started with
+--gcs-remote PORT and MAVProxy listens on PORT, as it listens on 14550 for a real vehicle. A pymavlink
+client on the API port (14540+i) watches the flight at the same time: the vehicle serves both.
+
+Install: pip install --no-deps mavproxy pyserial (its GUI dependencies are not needed for the CLI).
+"""
+from __future__ import annotations
+
+import dataclasses
+import os
+import queue
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from autopilot.params import PARAM_SPECS
+from gcs.launcher import StackConfig, ports
+from gcs.mission_files import load_mission
+from gcs.vehicle_client import VehicleClient, mavlink
+
+ROOT = Path(__file__).resolve().parents[2]
+SQUARE = ROOT / "missions" / "square.waypoints"
+MAVPROXY = Path(sys.executable).with_name("mavproxy.py")
+
+assert MAVPROXY.exists(), f"{MAVPROXY} missing: pip install --no-deps mavproxy pyserial"
+
+
+def quiet(**kw) -> dict:
+    if "telemetry" in {f.name for f in dataclasses.fields(StackConfig)}:
+        kw.setdefault("telemetry", False)
+    return kw
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def quiet_api(client: VehicleClient) -> VehicleClient:
+    """Turn the fast streams of the client's link off: it only watches events, and a socket nobody reads
+    while MAVProxy talks would overflow."""
+    for msg_id in (mavlink.MAVLINK_MSG_ID_ATTITUDE, mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
+                   mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED):
+        client.set_message_interval(msg_id, -1)
+    return client
+
+
+class MavProxy:
+    """mavproxy.py on a stdin pipe, its output lines in a queue."""
+
+    def __init__(self, master: str, cwd: Path):
+        env = dict(os.environ, PYTHONUNBUFFERED="1")      # otherwise its stdout is block-buffered in a pipe
+        self.p = subprocess.Popen(
+            [sys.executable, str(MAVPROXY), f"--master={master}", "--no-state",
+             "--default-modules=link,param,wp,mode,arm,cmdlong"],
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1,
+            env=env, cwd=cwd)
+        self.lines: list[str] = []
+        self.q: queue.Queue[str] = queue.Queue()
+        threading.Thread(target=self._read, daemon=True).start()
+
+    def _read(self) -> None:
+        for line in self.p.stdout:
+            line = line.rstrip("\n")
+            self.lines.append(line)
+            self.q.put(line)
+
+    def send(self, command: str) -> None:
+        self.p.stdin.write(command + "\n")
+        self.p.stdin.flush()
+
+    def expect(self, needle: str, timeout_s: float = 15.0) -> str:
+        """The next output line containing needle (lines carry the prompt as a prefix)."""
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end:
+            try:
+                line = self.q.get(timeout=0.1)
+            except queue.Empty:
+                if self.p.poll() is not None:
+                    break
+                continue
+            if needle in line:
+                return line
+        raise AssertionError(f"MAVProxy never printed {needle!r}; last lines:\n" + "\n".join(self.lines[-25:]))
+
+    def collect(self, needle: str, n: int, timeout_s: float = 15.0) -> list[str]:
+        return [self.expect(needle, timeout_s) for _ in range(n)]
+
+    def close(self) -> int | None:
+        try:
+            self.p.stdin.close()                          # EOF ends MAVProxy
+        except OSError:
+            pass
+        try:
+            return self.p.wait(10)
+        except subprocess.TimeoutExpired:
+            self.p.kill()
+            self.p.wait(5)
+            return None
+
+
+class Watcher(threading.Thread):
+    """A pymavlink client on the API port, recording the flight while MAVProxy flies it."""
+
+    def __init__(self, client: VehicleClient):
+        super().__init__(daemon=True)
+        self.c = client
+        self.reached: list[int] = []
+        self.armed_seen = False
+        self.armed = False
+        self.max_alt = 0.0
+        self.stop = threading.Event()
+
+    def run(self) -> None:
+        while not self.stop.is_set():
+            m = self.c.pump(0.05)
+            if m is None:
+                continue
+            kind = m.get_type()
+            if kind == "MISSION_ITEM_REACHED" and (not self.reached or self.reached[-1] != m.seq):
+                self.reached.append(m.seq)
+            elif kind == "HEARTBEAT" and m.get_srcComponent() == mavlink.MAV_COMP_ID_AUTOPILOT1:
+                self.armed = bool(m.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+                self.armed_seen |= self.armed
+            elif kind == "GLOBAL_POSITION_INT":
+                self.max_alt = max(self.max_alt, m.relative_alt * 1e-3)
+
+    def done(self, n_items: int) -> bool:
+        return self.reached[-1:] == [n_items - 1] and self.armed_seen and not self.armed
+
+
+def test_mavproxy_loads_lists_sets_arms_and_flies_the_square(instance, make_stack, tmp_path):
+    """MAVProxy 1.8 unchanged: `wp load` (legacy MISSION_ITEM with wp_use_mission_int 0, since MAVProxy scales
+    x/y by 1e7 in MISSION_ITEM_INT whatever the frame), `wp list`, `param show` (an INT32 decoded bytewise, as
+    MAVProxy does for a PX4 autopilot), `param set`, `arm throttle`, then PX4's MISSION mode with
+    `long DO_SET_MODE 1 4 4` (its `mode MISSION` is broken for PX4 in 1.8.75); the square completes."""
+    port = free_udp_port()
+    make_stack(instance, pin_cpu=True, autopilot_args=["--gcs-remote", str(port)], **quiet())
+    square = load_mission(SQUARE)
+    watch_client = quiet_api(VehicleClient(f"udpin:127.0.0.1:{ports(instance)['api']}", timeout_s=10.0))
+    watcher = Watcher(watch_client)
+    mp = MavProxy(f"udpin:127.0.0.1:{port}", tmp_path)
+    try:
+        mp.expect(f"Received {len(PARAM_SPECS)} parameters", 30.0)
+        watcher.start()
+
+        mp.send("set wp_use_mission_int 0")
+        mp.send(f"wp load {SQUARE}")
+        mp.expect(f"Loaded {len(square)} waypoints")
+        mp.expect("Got MISSION_ACK: TYPE_MISSION: ACCEPTED")
+
+        mp.send("wp list")
+        mp.expect(f"Requesting {len(square)} waypoints")
+        listed = mp.collect(" auto=", len(square))
+        # "<command> <frame> <x> <y> <z> p1=.. p2=.. p3=.. p4=.. cur=.. auto=.." (the prompt may lead the line)
+        fields = [line.split("p1=")[0].split()[-5:] for line in listed]
+        assert [int(f[0]) for f in fields] == [it.command for it in square]
+        assert all(int(f[1]) == mavlink.MAV_FRAME_LOCAL_NED for f in fields)
+        assert [round(float(f[2]), 3) for f in fields] == [round(it.x, 3) for it in square]
+        assert [round(float(f[3]), 3) for f in fields] == [round(it.y, 3) for it in square]
+        assert [round(float(f[4]), 3) for f in fields] == [round(it.z, 3) for it in square]
+
+        mp.send("param show ALT_CTRL")
+        assert mp.expect("ALT_CTRL").split()[-1] == "2"
+        mp.send("param set MASMC_Z_K 9")
+        time.sleep(0.5)
+        mp.send("param show MASMC_Z_K")
+        assert float(mp.expect("MASMC_Z_K").split()[-1]) == 9.0
+
+        mp.send("arm throttle")
+        mp.expect("Got COMMAND_ACK: COMPONENT_ARM_DISARM: ACCEPTED")
+        mp.send("long DO_SET_MODE 1 4 4")
+        mp.expect("Got COMMAND_ACK: DO_SET_MODE: ACCEPTED")
+        mp.expect("mission complete", 120.0)                 # STATUSTEXT, shown as "AP: mission complete"
+        end = time.monotonic() + 30.0
+        while time.monotonic() < end and not watcher.done(len(square)):
+            time.sleep(0.05)
+    finally:
+        watcher.stop.set()
+        if watcher.is_alive():
+            watcher.join(2.0)
+        code = mp.close()
+        watch_client.close()
+    assert watcher.reached == list(range(len(square))), watcher.reached
+    assert watcher.done(len(square)), "not landed and disarmed"
+    assert 0.9 < watcher.max_alt < 1.2, watcher.max_alt
+    assert code is not None, "MAVProxy did not exit on EOF"
+
+
+def test_parameter_set_by_mavproxy_is_seen_by_an_api_client(instance, make_stack, tmp_path):
+    """Two ground stations at once (heartbeat.md "Connecting to a GCS or MAVLink API"): a PARAM_SET from
+    MAVProxy on the ground-station link is broadcast as PARAM_VALUE ("Write Parameters") and reaches a
+    pymavlink client on the API link too; MAVProxy's cache follows a set made by that client."""
+    port = free_udp_port()
+    make_stack(instance, pin_cpu=True, autopilot_args=["--gcs-remote", str(port)], **quiet())
+    api = quiet_api(VehicleClient(f"udpin:127.0.0.1:{ports(instance)['api']}", timeout_s=10.0))
+    mp = MavProxy(f"udpin:127.0.0.1:{port}", tmp_path)
+    try:
+        mp.expect(f"Received {len(PARAM_SPECS)} parameters", 30.0)
+        mp.send("param set MIS_ACC_RAD 0.25")
+        got = api.wait_for(lambda m: m.get_type() == "PARAM_VALUE" and m.param_id == "MIS_ACC_RAD", 10.0,
+                           "the broadcast PARAM_VALUE")
+        assert got.param_value == pytest.approx(0.25)
+        api.param_set("MIS_LAND_SPD", 0.4)
+        time.sleep(0.3)
+        mp.send("param show MIS_LAND_SPD")
+        assert float(mp.expect("MIS_LAND_SPD").split()[-1]) == pytest.approx(0.4)
+    finally:
+        mp.close()
+        api.close()
