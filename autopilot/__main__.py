@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import resource
 import math
 import selectors
@@ -70,6 +71,14 @@ def _fly_frames(frames, stack: FlightStack, gcs: GcsLink, hil: HilClient, tel=No
         hil.send_actuators(t_us, cmd)
 
 
+def pin_main_thread(cpu: int) -> None:
+    """Pin only the calling thread (Linux: sched_setaffinity of tid 0); threads started before keep theirs."""
+    try:
+        os.sched_setaffinity(0, {cpu})
+    except (OSError, ValueError) as exc:
+        print(f"cannot pin to core {cpu}: {exc}", file=sys.stderr)
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="spider-autopilot", description=__doc__)
     ap.add_argument("--instance", "-i", type=int, default=0, help="instance i: HIL 4560+i, system id 1+i")
@@ -82,6 +91,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--api-port", type=int, help="local port of the API link (default 14580+i)")
     ap.add_argument("--gcs-remote", type=int, default=14550, help="ground station port (default 14550)")
     ap.add_argument("--api-remote", type=int, help="API client port (default 14540+i)")
+    ap.add_argument("--cpu", type=int, default=None,
+                    help="pin the main (control) thread to this core, after the telemetry threads have started")
     ap.add_argument("--spin-us", type=float, default=0.0,
                     help="lockstep: busy-poll the HIL link this long after each answer (use when on separate cores)")
     ap.add_argument("--zenoh-connect", default=None, metavar="ENDPOINT",
@@ -124,6 +135,8 @@ def main(argv=None) -> int:
             gcs.close()
             hil.close()
             return 2
+    if args.cpu is not None:
+        pin_main_thread(args.cpu)
     running = True
 
     def stop(signum, frame):

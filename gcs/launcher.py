@@ -27,19 +27,12 @@ PR_SET_PDEATHSIG = 1
 MAV_STATE_STANDBY = 3
 
 
-def _child_setup(cpu: int | None):
-    def setup():
-        # Die with the launcher even if it is SIGKILLed: no orphans.
-        try:
-            ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
-        except OSError:
-            pass
-        if cpu is not None:
-            try:
-                os.sched_setaffinity(0, {cpu})
-            except OSError:
-                pass
-    return setup
+def _child_setup():
+    # Die with the launcher even if it is SIGKILLed: no orphans.
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+    except OSError:
+        pass
 
 
 MAX_INSTANCE = 39
@@ -130,6 +123,11 @@ class Stack:
             self.endpoint = c.zenoh_connect or f"tcp/127.0.0.1:{ports(c.instance)['zenoh']}"
             sitl += ["--zenoh-connect", self.endpoint]
             ap += ["--zenoh-connect", self.endpoint]
+        if cpu is not None:
+            # each process pins its own main thread once its Zenoh session is open, so Zenoh's
+            # I/O threads stay free to run on the other core
+            sitl += ["--cpu", str(cpu)]
+            ap += ["--cpu", str(cpu)]
         if lockstep and cpu is None and c.spin_us > 0:
             sitl += ["--spin-us", str(c.spin_us)]
             ap += ["--spin-us", str(c.spin_us)]
@@ -138,7 +136,7 @@ class Stack:
             if c.telemetry:
                 self._start_bus()
             for name, cmd in (("spider-sitl", sitl + c.sitl_args), ("spider-autopilot", ap + c.autopilot_args)):
-                self.procs[name] = subprocess.Popen(cmd, env=env, preexec_fn=_child_setup(cpu))
+                self.procs[name] = subprocess.Popen(cmd, env=env, preexec_fn=_child_setup)
             self.wait_ready(ready_timeout_s)
         except BaseException:
             self.stop()

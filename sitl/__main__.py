@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import resource
 import signal
 import sys
@@ -34,6 +35,14 @@ def parse_perturbation(text: str) -> Perturbation:
     return p
 
 
+def pin_main_thread(cpu: int) -> None:
+    """Pin only the calling thread (Linux: sched_setaffinity of tid 0); threads started before keep theirs."""
+    try:
+        os.sched_setaffinity(0, {cpu})
+    except (OSError, ValueError) as exc:
+        print(f"cannot pin to core {cpu}: {exc}", file=sys.stderr)
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="spider-sitl", description=__doc__)
     ap.add_argument("--instance", "-i", type=int, default=0, help="instance number i: HIL port 4560+i")
@@ -51,6 +60,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--noise", action="store_true", help="enable the default sensor noise and bias")
     ap.add_argument("--motor-tau", type=float, default=0.0, help="first-order motor lag [s] (0 = the paper's model)")
     ap.add_argument("--no-sonar", action="store_true", help="do not send DISTANCE_SENSOR")
+    ap.add_argument("--cpu", type=int, default=None,
+                    help="pin the main (control) thread to this core, after the telemetry threads have started")
     ap.add_argument("--spin-us", type=float, default=0.0,
                     help="lockstep: busy-poll this long for the answer before blocking (use when on separate cores)")
     ap.add_argument("--duration", type=float, default=0.0, help="stop after this much sim time [s] (0 = run until stopped)")
@@ -91,6 +102,8 @@ def main(argv=None) -> int:
             server.close()
             return 2
 
+    if args.cpu is not None:
+        pin_main_thread(args.cpu)
     def stop(signum, frame):
         server.running = False
     signal.signal(signal.SIGTERM, stop)
