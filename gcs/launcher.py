@@ -27,12 +27,20 @@ PR_SET_PDEATHSIG = 1
 MAV_STATE_STANDBY = 3
 
 
-def _child_setup():
-    # Die with the launcher even if it is SIGKILLed: no orphans.
-    try:
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
-    except OSError:
-        pass
+def _child_setup(cpu: int | None = None):
+    """preexec_fn for a child: die with the launcher even if it is SIGKILLed (no orphans), and
+    optionally pin the whole process to one core."""
+    def setup():
+        try:
+            ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+        except OSError:
+            pass
+        if cpu is not None:
+            try:
+                os.sched_setaffinity(0, {cpu})
+            except OSError:
+                pass
+    return setup
 
 
 MAX_INSTANCE = 39
@@ -136,7 +144,7 @@ class Stack:
             if c.telemetry:
                 self._start_bus()
             for name, cmd in (("spider-sitl", sitl + c.sitl_args), ("spider-autopilot", ap + c.autopilot_args)):
-                self.procs[name] = subprocess.Popen(cmd, env=env, preexec_fn=_child_setup)
+                self.procs[name] = subprocess.Popen(cmd, env=env, preexec_fn=_child_setup())
             self.wait_ready(ready_timeout_s)
         except BaseException:
             self.stop()
