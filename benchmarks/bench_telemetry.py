@@ -85,10 +85,11 @@ def bench_zenoh(n: int, port: int) -> None:
 
     def on_sample(sample):
         data = sample.payload.to_bytes()
-        if not sizes:
-            sizes.append(len(data))
-        seqs.append(decode(data)["seq"])
-        times.append(time.perf_counter())
+        for line in data.split(b"\n"):           # the publisher batches samples as JSON Lines
+            if not sizes:
+                sizes.append(len(line))
+            seqs.append(decode(line)["seq"])
+            times.append(time.perf_counter())
         if len(seqs) >= n:
             done.set()
 
