@@ -2,12 +2,13 @@
 from __future__ import annotations
 
 import argparse
-import os
 import resource
 import math
 import selectors
 import signal
 import sys
+
+from spider_link.affinity import pin_main_thread
 
 from .commander import FlightStack
 from .links.gcs import GcsLink
@@ -69,14 +70,6 @@ def _fly_frames(frames, stack: FlightStack, gcs: GcsLink, hil: HilClient, tel=No
             log(f"error in the control step at t={t_us * 1e-6:.3f} s: {exc!r}")
             cmd = stack.motor_cmd
         hil.send_actuators(t_us, cmd)
-
-
-def pin_main_thread(cpu: int) -> None:
-    """Pin only the calling thread (Linux: sched_setaffinity of tid 0); threads started before keep theirs."""
-    try:
-        os.sched_setaffinity(0, {cpu})
-    except (OSError, ValueError) as exc:
-        print(f"cannot pin to core {cpu}: {exc}", file=sys.stderr)
 
 
 def build_parser() -> argparse.ArgumentParser:

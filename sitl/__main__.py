@@ -2,10 +2,11 @@
 from __future__ import annotations
 
 import argparse
-import os
 import resource
 import signal
 import sys
+
+from spider_link.affinity import pin_main_thread
 
 from .hil_server import HilServer, StallTimeout
 from .rigid_body import initial_state
@@ -33,14 +34,6 @@ def parse_perturbation(text: str) -> Perturbation:
     except ValueError as exc:
         raise argparse.ArgumentTypeError(str(exc)) from None
     return p
-
-
-def pin_main_thread(cpu: int) -> None:
-    """Pin only the calling thread (Linux: sched_setaffinity of tid 0); threads started before keep theirs."""
-    try:
-        os.sched_setaffinity(0, {cpu})
-    except (OSError, ValueError) as exc:
-        print(f"cannot pin to core {cpu}: {exc}", file=sys.stderr)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -20,6 +20,12 @@ from gcs.launcher import _child_setup, ports
 from gcs.vehicle_client import LinkError, VehicleClient, mavlink
 
 ROOT = Path(__file__).resolve().parents[2]
+
+
+def quiet(**kw) -> dict:
+    """StackConfig options for tests that do not look at telemetry: no Zenoh bus."""
+    kw.setdefault("telemetry", False)
+    return kw
 MISSIONS = ROOT / "missions"
 BIN = Path(sys.executable).parent
 MAV_STATE_STANDBY = 3

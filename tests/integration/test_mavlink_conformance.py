@@ -32,6 +32,7 @@ from autopilot.params import PARAM_SPECS, ParamStore
 from gcs.launcher import Stack, StackConfig, free_instance, ports
 from gcs.mission_files import load_mission
 from gcs.vehicle_client import VehicleClient, mavlink, param_value
+from stackutil import quiet  # tests/integration is on sys.path (no package)
 
 ROOT = Path(__file__).resolve().parents[2]
 SQUARE = ROOT / "missions" / "square.waypoints"
@@ -45,13 +46,6 @@ GROUND_SPEED = 4.0            # the shared ground vehicle's sim runs at 4x real 
 
 
 # ---- setup ------------------------------------------------------------------------------------------
-def quiet(**kw) -> dict:
-    """StackConfig options: no Zenoh bus (not under test here) when the launcher has that switch."""
-    if "telemetry" in {f.name for f in dataclasses.fields(StackConfig)}:
-        kw.setdefault("telemetry", False)
-    return kw
-
-
 def free_udp_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))

@@ -10,7 +10,6 @@ Install: pip install --no-deps mavproxy pyserial (its GUI dependencies are not n
 """
 from __future__ import annotations
 
-import dataclasses
 import os
 import queue
 import socket
@@ -26,18 +25,13 @@ from autopilot.params import PARAM_SPECS
 from gcs.launcher import StackConfig, ports
 from gcs.mission_files import load_mission
 from gcs.vehicle_client import VehicleClient, mavlink
+from stackutil import quiet  # tests/integration is on sys.path (no package)
 
 ROOT = Path(__file__).resolve().parents[2]
 SQUARE = ROOT / "missions" / "square.waypoints"
 MAVPROXY = Path(sys.executable).with_name("mavproxy.py")
 
 assert MAVPROXY.exists(), f"{MAVPROXY} missing: pip install --no-deps mavproxy pyserial"
-
-
-def quiet(**kw) -> dict:
-    if "telemetry" in {f.name for f in dataclasses.fields(StackConfig)}:
-        kw.setdefault("telemetry", False)
-    return kw
 
 
 def free_udp_port() -> int:

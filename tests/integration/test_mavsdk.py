@@ -10,7 +10,6 @@ AUTO/MISSION custom mode. Every wait is bounded with asyncio.wait_for.
 from __future__ import annotations
 
 import asyncio
-import dataclasses
 import math
 from pathlib import Path
 
@@ -20,6 +19,7 @@ from autopilot.links.gcs import HOME_LAT_DEG, HOME_LON_DEG
 from gcs.launcher import StackConfig, ports
 from gcs.mission_files import load_mission
 from gcs.vehicle_client import VehicleClient
+from stackutil import quiet  # tests/integration is on sys.path (no package)
 
 from mavsdk.asyncio import Configuration, Mavsdk    # pip install mavsdk (4.x, the native one)
 from mavsdk.asyncio.plugins.action import ActionAsync
@@ -28,12 +28,6 @@ from mavsdk.asyncio.plugins.param import ParamAsync
 from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
 
 SQUARE = Path(__file__).resolve().parents[2] / "missions" / "square.waypoints"
-
-
-def quiet(**kw) -> dict:
-    if "telemetry" in {f.name for f in dataclasses.fields(StackConfig)}:
-        kw.setdefault("telemetry", False)
-    return kw
 
 
 def square_items() -> list[MissionItem]:
