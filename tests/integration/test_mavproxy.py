@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import os
 import queue
+import re
 import socket
 import subprocess
 import sys
@@ -32,6 +33,13 @@ SQUARE = ROOT / "missions" / "square.waypoints"
 MAVPROXY = Path(sys.executable).with_name("mavproxy.py")
 
 assert MAVPROXY.exists(), f"{MAVPROXY} missing: pip install --no-deps mavproxy pyserial"
+
+
+def param_shown(line: str, name: str) -> float:
+    """The value in MAVProxy's `param show` line; its prompt may be printed on the same line."""
+    m = re.search(re.escape(name) + r"\s+(-?[0-9.]+(?:e-?[0-9]+)?)", line)
+    assert m, f"no value for {name} in {line!r}"
+    return float(m.group(1))
 
 
 def free_udp_port() -> int:
@@ -165,11 +173,11 @@ def test_mavproxy_loads_lists_sets_arms_and_flies_the_square(instance, make_stac
         assert [round(float(f[4]), 3) for f in fields] == [round(it.z, 3) for it in square]
 
         mp.send("param show ALT_CTRL")
-        assert mp.expect("ALT_CTRL").split()[-1] == "2"
+        assert param_shown(mp.expect("ALT_CTRL"), "ALT_CTRL") == 2
         mp.send("param set MASMC_Z_K 9")
         time.sleep(0.5)
         mp.send("param show MASMC_Z_K")
-        assert float(mp.expect("MASMC_Z_K").split()[-1]) == 9.0
+        assert param_shown(mp.expect("MASMC_Z_K"), "MASMC_Z_K") == 9.0
 
         mp.send("arm throttle")
         mp.expect("Got COMMAND_ACK: COMPONENT_ARM_DISARM: ACCEPTED")
@@ -208,7 +216,7 @@ def test_parameter_set_by_mavproxy_is_seen_by_an_api_client(instance, make_stack
         api.param_set("MIS_LAND_SPD", 0.4)
         time.sleep(0.3)
         mp.send("param show MIS_LAND_SPD")
-        assert float(mp.expect("MIS_LAND_SPD").split()[-1]) == pytest.approx(0.4)
+        assert param_shown(mp.expect("MIS_LAND_SPD"), "MIS_LAND_SPD") == pytest.approx(0.4)
     finally:
         mp.close()
         api.close()
