@@ -17,6 +17,7 @@ from .mission_item import USER_1, USER_2
 from .params import LAW_NAMES, ParamError, ParamStore
 
 HIL_BASE_PORT = 4560
+GCS_POLL_EVERY_SPUN_FRAMES = 8      # while busy-polling the HIL link: 40 ms of sim time at most
 
 
 def log(msg: str) -> None:
@@ -144,10 +145,14 @@ def main(argv=None) -> int:
     log(f"system {1 + args.instance}, controller {args.controller}, HIL -> udp {hil.sim_addr[0]}:{hil.sim_addr[1]}")
     spin_s = args.spin_us * 1e-6
     frames = []
+    spun = 0
     while running:
         if frames and spin_s > 0:
             frames = hil.spin(spin_s)        # the next frame usually comes within ~50 us
             if frames:
+                spun += 1
+                if spun % GCS_POLL_EVERY_SPUN_FRAMES == 0:
+                    gcs.poll()               # spinning skips the selector: look at the ground links too
                 _fly_frames(frames, stack, gcs, hil, tel)
                 continue
         ready = sel.select(timeout=0.1)
