@@ -125,7 +125,7 @@ def _add_fly(sub) -> None:
 
 def _cmd_fly(args) -> int:
     from autopilot.mission_item import NAV_LAND
-    from . import metrics
+    from .experiments import mission_indexes
     from .fly import ScheduledDisturbance, fly_mission
     from .launcher import Stack, StackError, ports
     from .mission_files import MissionFileError, load_mission
@@ -181,9 +181,8 @@ def _cmd_fly(args) -> int:
         _print_completeness(log_path, report)
     s = log.samples()
     t_end = float(s.t_s[-1]) if s.t_s.size else 0.0
-    horiz = metrics.error_indexes(s.t_s, metrics.horizontal_error(s.north_m, s.east_m, s.ref_north_m, s.ref_east_m),
-                                  0.0, t_end + 1.0)
-    alt = metrics.error_indexes(s.t_s, s.ref_alt_m - s.alt_m, 0.0, t_end + 1.0)
+    indexes = mission_indexes(s)
+    horiz, alt = indexes["horizontal"], indexes["altitude"]
     print(f"mission {args.file}: {'completed' if log.completed else 'NOT completed'}; "
           f"items reached {log.reached}; {t_end:.2f} s sim in {wall:.2f} s wall")
     for line in log.acks:

@@ -99,3 +99,14 @@ def evaluate(spec: dict, s: Samples) -> dict[str, float]:
     else:
         raise ValueError(f"unknown metric kind {kind!r}")
     return out
+
+
+def mission_indexes(s: Samples) -> dict[str, dict[str, float]]:
+    """What `spider-gcs fly` and `spider-gcs report` print for any mission: ISE, IAE, ITAE of the
+    horizontal error norm and of the altitude error, over the whole mission from its start."""
+    t_end = float(s.t_s[-1]) + 1.0 if s.t_s.size else 1.0
+    return {
+        "horizontal": metrics.error_indexes(
+            s.t_s, metrics.horizontal_error(s.north_m, s.east_m, s.ref_north_m, s.ref_east_m), 0.0, t_end),
+        "altitude": metrics.error_indexes(s.t_s, s.ref_alt_m - s.alt_m, 0.0, t_end),
+    }

@@ -12,9 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..experiments import Experiment, evaluate
+from ..experiments import Experiment, evaluate, mission_indexes
 from ..inprocess import FlightRecord
-from ..metrics import error_indexes, horizontal_error
 from .logfile import read_messages
 
 AXES = ("X", "Y", "Z", "ROLL", "PITCH", "YAW")
@@ -81,14 +80,8 @@ def record_from_capture(path, instance: int | None = None, allow_truncated: bool
 
 
 def flight_indexes(rec: FlightRecord) -> dict[str, dict[str, float]]:
-    """The indexes `spider-gcs fly` prints: horizontal and altitude error over the whole mission."""
-    smp = rec.samples()
-    t_end = float(smp.t_s[-1]) + 1.0 if smp.t_s.size else 1.0
-    return {
-        "horizontal": error_indexes(smp.t_s, horizontal_error(smp.north_m, smp.east_m, smp.ref_north_m, smp.ref_east_m),
-                                    0.0, t_end),
-        "altitude": error_indexes(smp.t_s, smp.ref_alt_m - smp.alt_m, 0.0, t_end),
-    }
+    """The indexes `spider-gcs fly` prints (experiments.mission_indexes), from a record."""
+    return mission_indexes(rec.samples())
 
 
 def write_report(path, out_dir, experiment: Experiment | None = None, allow_truncated: bool = False,
