@@ -52,7 +52,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--seed", type=int, default=0, help="sensor noise seed")
     ap.add_argument("--noise", action="store_true", help="enable the default sensor noise and bias")
     ap.add_argument("--motor-tau", type=float, default=0.0, help="first-order motor lag [s] (0 = the paper's model)")
-    ap.add_argument("--no-sonar", action="store_true", help="do not send DISTANCE_SENSOR")
+    ap.add_argument("--sonar", action="store_true",
+                    help="also send DISTANCE_SENSOR (the sonar; the ground-truth estimator does not need it)")
     ap.add_argument("--cpu", type=int, default=None,
                     help="pin the main (control) thread to this core, after the telemetry threads have started")
     ap.add_argument("--spin-us", type=float, default=0.0,
@@ -79,7 +80,7 @@ def main(argv=None) -> int:
     try:
         server = HilServer(vehicle, Sensors(noise, args.seed), port, control_dt_us, lockstep=not args.realtime,
                            speed=args.speed, stall_warn_s=args.stall_warn, stall_timeout_s=args.stall_timeout,
-                           sonar=not args.no_sonar, duration_s=args.duration,
+                           sonar=args.sonar, duration_s=args.duration,
                            spin_s=args.spin_us * 1e-6)
     except OSError as exc:
         print(f"spider-sitl: cannot bind udp 127.0.0.1:{port}: {exc}", file=sys.stderr)

@@ -57,13 +57,16 @@ class _Spec:
 
 
 class FastLink:
-    def __init__(self, src_system: int, src_component: int, messages=()):
+    def __init__(self, src_system: int, src_component: int, messages=(), ignore=()):
+        """messages: the message classes this codec packs and decodes; ignore: message classes whose
+        frames `unpack` drops unread (a receiver that has no use for them saves their decoding)."""
         self.src_system = src_system
         self.src_component = src_component
         self.seq = 0
         self.specs = {}
         for cls in messages:
             self.specs[cls.id] = _Spec(cls)
+        self.ignored = frozenset(cls.id for cls in ignore)
         self.bad_frames = 0
 
     def pack(self, cls, *values) -> bytes:
@@ -123,6 +126,9 @@ class FastLink:
                 rest += data[i:]
                 break
             mid = data[i + 7] | (data[i + 8] << 8) | (data[i + 9] << 16)
+            if mid in self.ignored:
+                i = end
+                continue
             spec = self.specs.get(mid)
             if spec is None or incompat & 1:
                 rest += data[i:end]

@@ -31,7 +31,9 @@ class HilClient:
         self.sock.setblocking(False)
         self.mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=mavlink.MAV_COMP_ID_AUTOPILOT1)
         self.mav.robust_parsing = True
-        self.fast = FastLink(sysid, mavlink.MAV_COMP_ID_AUTOPILOT1, HIL_MESSAGES)
+        # HIL_SENSOR is read by no estimator here (ground truth comes from ODOMETRY): skip its decoding
+        self.fast = FastLink(sysid, mavlink.MAV_COMP_ID_AUTOPILOT1, HIL_MESSAGES,
+                             ignore=(mavlink.MAVLink_hil_sensor_message,))
         self.estimator = GroundTruthEstimator()
         self.log = log
         self.last_wake = 0.0
