@@ -21,7 +21,6 @@ from spider_link.fastlink import STREAM_MESSAGES, FastLink, decode_in_order  # n
 mavlink = mavutil.mavlink
 GCS_SYSID = 255
 GCS_COMPID = mavlink.MAV_COMP_ID_MISSIONPLANNER
-RESULT_NAMES = {v.name: k for k, v in mavlink.enums["MAV_RESULT"].items()}
 
 
 class LinkError(RuntimeError):

@@ -30,8 +30,6 @@ MASMC (eqs. 43-47): SMC with eps replaced by the adaptive switching gain K_a. Ou
 """
 from __future__ import annotations
 
-import math
-
 import numpy as np
 from numba import njit
 
@@ -124,6 +122,3 @@ def axis_update(law: int, e: float, e_dot: float, a_ref: float, dt: float, g: np
     cs[base + CS_OUT] = a
     return a
 
-
-def wrap_pi(angle_rad: float) -> float:
-    return math.atan2(math.sin(angle_rad), math.cos(angle_rad))

@@ -39,7 +39,6 @@ class HilClient:
         self.last_wake = 0.0
         self.frames = 0
         self.bad_frames = 0
-        self.acks: list = []
         self.sonar_m: float | None = None
 
     def wake(self) -> None:
@@ -95,8 +94,9 @@ class HilClient:
                     self.frames += 1
                 elif kind == "DISTANCE_SENSOR":
                     self.sonar_m = msg.current_distance * 0.01
-                elif kind == "COMMAND_ACK":
-                    self.acks.append(msg)
+                elif kind == "COMMAND_ACK" and msg.result != mavlink.MAV_RESULT_ACCEPTED:
+                    # the autopilot validated it first, so a refusal here means the two disagree: say so
+                    self.log(f"the simulator refused world command {msg.command} (result {msg.result})")
                 elif kind == "BAD_DATA":
                     self.bad_frames += 1
         return frames
