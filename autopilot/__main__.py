@@ -7,6 +7,7 @@ import math
 import selectors
 import signal
 import sys
+import time
 
 from spider_link.affinity import pin_main_thread
 
@@ -17,7 +18,8 @@ from .mission_item import USER_1, USER_2
 from .params import LAW_NAMES, ParamError, ParamStore
 
 HIL_BASE_PORT = 4560
-GCS_POLL_EVERY_SPUN_FRAMES = 8      # while busy-polling the HIL link: 40 ms of sim time at most
+GCS_POLL_INTERVAL_S = 0.002         # while frames flow: how often the ground links are looked at (wall)
+FLOW_TIMEOUT_S = 0.02               # no frame for this long: back to waiting on every link
 
 
 def log(msg: str) -> None:
@@ -144,17 +146,22 @@ def main(argv=None) -> int:
         sel.register(s, selectors.EVENT_READ, "gcs")
     log(f"system {1 + args.instance}, controller {args.controller}, HIL -> udp {hil.sim_addr[0]}:{hil.sim_addr[1]}")
     spin_s = args.spin_us * 1e-6
-    frames = []
-    spun = 0
+    last_gcs_poll = 0.0
     while running:
-        if frames and spin_s > 0:
-            frames = hil.spin(spin_s)        # the next frame usually comes within ~50 us
-            if frames:
-                spun += 1
-                if spun % GCS_POLL_EVERY_SPUN_FRAMES == 0:
-                    gcs.poll()               # spinning skips the selector: look at the ground links too
-                _fly_frames(frames, stack, gcs, hil, tel)
-                continue
+        # While frames flow, wait on the HIL socket alone (one system call a frame, or a busy-poll) and
+        # look at the ground links every GCS_POLL_INTERVAL_S; when they stop, fall back to the selector.
+        frames = hil.spin(spin_s) if spin_s > 0 else hil.receive_flowing(FLOW_TIMEOUT_S)
+        while frames:
+            _fly_frames(frames, stack, gcs, hil, tel)     # a frame received is always answered
+            if not running:
+                break
+            now = time.monotonic()
+            if now - last_gcs_poll >= GCS_POLL_INTERVAL_S:
+                last_gcs_poll = now
+                gcs.poll()               # commands that arrived act from the next frame on
+            frames = hil.spin(spin_s) if spin_s > 0 else hil.receive_flowing(FLOW_TIMEOUT_S)
+        if not running:
+            break
         ready = sel.select(timeout=0.1)
         if not ready:
             hil.wake()
@@ -164,13 +171,11 @@ def main(argv=None) -> int:
         hil_ready = False
         for key, _ in ready:
             if key.data == "gcs":
-                gcs.poll()                    # commands that arrived act from the next frame on
+                gcs.poll()
             else:
                 hil_ready = True
-        if not hil_ready:
-            continue
-        frames = hil.receive()
-        _fly_frames(frames, stack, gcs, hil, tel)
+        if hil_ready:
+            _fly_frames(hil.receive(), stack, gcs, hil, tel)
     ru = resource.getrusage(resource.RUSAGE_SELF)
     log(f"cpu {ru.ru_utime:.2f} s user, {ru.ru_stime:.2f} s system; "
         f"{ru.ru_nvcsw} voluntary, {ru.ru_nivcsw} involuntary context switches")

@@ -7,6 +7,7 @@ commands) and every command received on the GCS link.
 """
 from __future__ import annotations
 
+from spider_bus import samples
 from spider_bus.publisher import TelemetryPublisher
 
 from . import cascade
@@ -30,20 +31,16 @@ class AutopilotTelemetry:
         refs = (r[0], r[1], r[2], d[cascade.D_PHI_REF], d[cascade.D_THETA_REF], r[3])
         meas = (m[0], m[1], -m[2], m[6], m[7], m[8])
         laws = (int(g[P.POS_CTRL]), int(g[P.ALT_CTRL]), int(g[P.ATT_CTRL]))
-        loops = {}
-        for i, name in enumerate(AXES):
+        loops = []
+        for i in range(len(AXES)):
             law = laws[_LAW_GROUP[i]]
             b = i * CS_BLOCK
-            loops[name] = {"ref": refs[i], "meas": meas[i], "error": cs[b + CS_E],
-                           "s": None if law == LAW_PID else cs[b + CS_S],
-                           "k_a": cs[b + CS_KA] if law == LAW_MASMC else None,
-                           "out": cs[b + CS_OUT]}
+            loops.append(samples.Loop(refs[i], meas[i], cs[b + CS_E], None if law == LAW_PID else cs[b + CS_S],
+                                      cs[b + CS_KA] if law == LAW_MASMC else None, cs[b + CS_OUT]))
         ex = st.mission_executor
-        self.pub.publish("control", t_us, {
-            "mode": st.state.name, "mission_seq": ex.current_seq if ex else -1,
-            "reference": {"north_m": r[0], "east_m": r[1], "alt_m": r[2], "yaw_rad": r[3]},
-            "loops": loops, "u": d[cascade.D_U1:cascade.D_U4 + 1], "motor_cmd": st.motor_cmd.tolist(),
-        })
+        self.pub.publish_samples("control", [samples.Control(
+            t_us, 0, st.state.name, ex.current_seq if ex else -1, samples.Reference(r[0], r[1], r[2], r[3]),
+            samples.Loops(*loops), d[cascade.D_U1:cascade.D_U4 + 1], st.motor_cmd.tolist())])
 
     def event(self, t_us: int, kind: str, detail: str) -> None:
         self.pub.publish("event", t_us, {"kind": kind, "detail": detail})

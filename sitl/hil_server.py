@@ -19,8 +19,8 @@ command and counts as a missed frame.
 """
 from __future__ import annotations
 
-import math
 import socket
+import struct
 import sys
 import time
 from dataclasses import dataclass, field
@@ -28,24 +28,17 @@ from dataclasses import dataclass, field
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
+from spider_link import hil_codec
 from spider_link.fastlink import HIL_MESSAGES, FastLink, parse_datagram
 
-from .sensors import Sensors
+from .sensors import SENSOR_LEN, Sensors
 from .vehicle import ForceDisturbance, Vehicle
 from .vehicle_params import Perturbation
 
 MAV_CMD_USER_1 = 31010
 MAV_CMD_USER_2 = 31011
-HIL_SENSOR_FIELDS = 0b1_1010_0011_1111   # acc, gyro, abs_pressure, pressure_alt, temperature
-NAN21 = [math.nan] + [0.0] * 20
-
-
-def euler_to_quaternion(phi: float, theta: float, psi: float) -> list[float]:
-    cr, sr = math.cos(phi / 2), math.sin(phi / 2)
-    cp, sp = math.cos(theta / 2), math.sin(theta / 2)
-    cy, sy = math.cos(psi / 2), math.sin(psi / 2)
-    return [cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
-            cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy]
+MOTOR_CMD_FULL = 500.0              # HIL control 1.0 = motor command 500
+LOCKSTEP_POLL_S = 0.05              # how often a lockstep wait looks up (stall reports, signals)
 
 
 class StallTimeout(RuntimeError):
@@ -89,6 +82,14 @@ class HilServer:
         self.mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=mavlink.MAV_COMP_ID_SYSTEM_CONTROL)
         self.mav.robust_parsing = True
         self.fast = FastLink(1, mavlink.MAV_COMP_ID_SYSTEM_CONTROL, HIL_MESSAGES)
+        # the compiled hot path (spider_link.hil_codec) works in these preallocated buffers
+        self.seq = 0
+        self._out = hil_codec.new_frame_buffer()
+        self._out_view = memoryview(self._out)
+        self._scratch = hil_codec.new_scratch()
+        self._in = np.zeros(65536, np.uint8)
+        self._sensor = np.zeros(SENSOR_LEN)
+        self._controls = np.zeros(4)
         self.peer: tuple[str, int] | None = None
         self.stats = LinkStats()
         self.motor_cmd = np.zeros(4)
@@ -100,18 +101,35 @@ class HilServer:
     # ---- receiving ------------------------------------------------------------------------------
     def _receive(self, timeout_s: float) -> None:
         self.sock.settimeout(max(timeout_s, 1e-6))
+        self._receive_now()
+
+    def _receive_now(self, flags: int = 0) -> bool:
+        """One datagram, as the socket's mode and flags allow; False when none came."""
         try:
-            data, addr = self.sock.recvfrom(65536)
-        except (socket.timeout, BlockingIOError):
-            return
+            n, addr = self.sock.recvfrom_into(self._in, 0, flags)
+        except (socket.timeout, BlockingIOError, InterruptedError):
+            return False
         except OSError:
-            return                    # ICMP port unreachable from a peer that went away
-        self._handle(data, addr)
+            return False              # ICMP port unreachable from a peer that went away
+        t_us = hil_codec.unpack_actuator_frame(self._in, n, self._scratch, self._controls)
+        if t_us >= 0:                 # the lockstep answer, read by the compiled codec
+            if self.peer != addr:
+                self._new_peer(addr)
+            self.motor_cmd = self._controls * MOTOR_CMD_FULL
+            self._got_actuators_for = t_us
+        else:
+            self._handle(bytes(self._in[:n]), addr)
+        return True
+
+    def _new_peer(self, addr) -> None:
+        if self.peer is None:
+            self.log(f"peer {addr[0]}:{addr[1]} connected")
+        self.peer = addr
 
     def _handle(self, data: bytes, addr) -> None:
+        """The general path: every message pymavlink knows, and a report of what is malformed."""
         if self.peer is None:
-            self.peer = addr
-            self.log(f"peer {addr[0]}:{addr[1]} connected")
+            self._new_peer(addr)
         known, rest = self.fast.unpack(data)
         for msg_id, _, _, msg in known:
             if msg_id == mavlink.MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS:
@@ -145,7 +163,7 @@ class HilServer:
             self._bad(f"HIL_ACTUATOR_CONTROLS out of [0, 1] or NaN: {list(c[:4])} (ignored)")
             return                     # (NaN fails every comparison)
         self.peer = addr
-        self.motor_cmd = np.array((c[0] * 500.0, c[1] * 500.0, c[2] * 500.0, c[3] * 500.0))
+        self.motor_cmd = np.array(c[:4]) * MOTOR_CMD_FULL
         self._got_actuators_for = int(msg.time_usec)
 
     def _on_command(self, msg, addr) -> None:
@@ -170,23 +188,17 @@ class HilServer:
         self.sock.sendto(ack.pack(self.mav), addr)
 
     # ---- sending --------------------------------------------------------------------------------
-    def _frame_bytes(self, t_us: int) -> bytes:
+    def _frame_bytes(self, t_us: int) -> memoryview:
+        """The frame for t_us (HIL_SENSOR [+ DISTANCE_SENSOR] + ODOMETRY), packed by the compiled codec."""
         v = self.vehicle
-        x = v.state
-        s = self.sensors.sample(x, v.acceleration_ned())
+        sensor = self.sensors.sample_into(v.state, v.acceleration_ned(), self._sensor)
         if self.telemetry:
-            self.telemetry.sensors(t_us, s)
-        pack = self.fast.pack
-        out = pack(mavlink.MAVLink_hil_sensor_message, t_us, *s.accel_m_s2, *s.gyro_rad_s, 0.2, 0.0, 0.4,
-                   s.pressure_hpa, 0.0, s.baro_alt_m, 20.0, HIL_SENSOR_FIELDS, 0)
-        if self.sonar and s.sonar_m is not None:
-            out += pack(mavlink.MAVLink_distance_sensor_message, t_us // 1000, 44, 400, int(round(s.sonar_m * 100)),
-                        mavlink.MAV_DISTANCE_SENSOR_ULTRASOUND, 0, mavlink.MAV_SENSOR_ROTATION_PITCH_270, 0,
-                        0.0, 0.0, (0.0, 0.0, 0.0, 0.0), 0)
-        out += pack(mavlink.MAVLink_odometry_message, t_us, mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_LOCAL_NED,
-                    x[0], x[1], x[2], euler_to_quaternion(x[6], x[7], x[8]),
-                    x[3], x[4], x[5], x[9], x[10], x[11], NAN21, NAN21, 0, 0, 0)
-        return out
+            self.telemetry.sensors(t_us, sensor)
+        n, frames = hil_codec.pack_sensor_frame(self._out, self._scratch, self.seq, 1,
+                                                mavlink.MAV_COMP_ID_SYSTEM_CONTROL, t_us, sensor, v.state,
+                                                self.sonar)
+        self.seq = (self.seq + frames) & 0xFF
+        return self._out_view[:n]
 
     # ---- the loop -------------------------------------------------------------------------------
     def run(self) -> LinkStats:
@@ -230,27 +242,23 @@ class HilServer:
         """Busy-poll for the answer for up to spin_s: on separate cores this skips the ~35 us
         wake-up of a blocked process (costs a core while the peer computes)."""
         end = time.perf_counter() + self.spin_s
-        sock = self.sock
-        sock.setblocking(False)
-        try:
-            while self._got_actuators_for != t_us and time.perf_counter() < end:
-                try:
-                    data, addr = sock.recvfrom(65536)
-                except (BlockingIOError, InterruptedError):
-                    continue
-                except OSError:
-                    return
-                self._handle(data, addr)
-        finally:
-            sock.setblocking(True)
+        while self._got_actuators_for != t_us and time.perf_counter() < end:
+            self._receive_now(socket.MSG_DONTWAIT)
 
     def _wait_lockstep(self, t_us: int) -> None:
         if self.spin_s > 0:
             self._spin(t_us)
         start = time.monotonic()
         warned_at = 0.0
+        if self.sock.gettimeout() is not None:
+            # blocking with a kernel timeout (SO_RCVTIMEO): one system call per answer
+            self.sock.settimeout(None)
+            self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVTIMEO,
+                                 struct.pack("ll", 0, int(LOCKSTEP_POLL_S * 1e6)))
         while self.running and self._got_actuators_for != t_us:
-            self._receive(0.05)
+            self._receive_now()
+            if self._got_actuators_for == t_us:
+                break
             waited = time.monotonic() - start
             if waited > self.stall_warn_s and waited - warned_at > self.stall_warn_s:
                 if warned_at == 0.0:

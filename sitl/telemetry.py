@@ -1,13 +1,18 @@
 """The SITL's telemetry on the Zenoh bus (keys spider/<i>/sitl/<topic>, schemas in spider_bus.schemas).
 
 sitl/state at the physics rate (every `decimation`-th physics step), sitl/sensors at the frame
-rate, sitl/link once a second of sim time and on every stall.
+rate, sitl/link once a second of sim time and on every stall. The high-rate topics are
+spider_bus.samples Structs, published a control step's worth at a time.
 """
 from __future__ import annotations
 
+import math
+
+import numpy as np
+
+from spider_bus import samples
 from spider_bus.publisher import TelemetryPublisher
 
-from .sensors import SensorFrame
 from .vehicle import Vehicle
 
 
@@ -20,41 +25,44 @@ class SitlTelemetry:
         self._step = 0
         self._next_link_us = 0
         self._last_p = None
-        self._p_dict: dict = {}
+        self._perturbation = None
         self._force = [0.0, 0.0, 0.0]
 
-    def _state(self, t_us: int, x, v: Vehicle) -> None:
+    def _perturbation_of(self, v: Vehicle) -> samples.Perturbation:
         p = v.perturbation
-        s = x.tolist()                 # one conversion, then list slices (hot: 1 kHz)
-        self.pub.publish("state", t_us, {
-            "pos_ned_m": s[0:3], "vel_ned_m_s": s[3:6], "euler_rad": s[6:9], "rates_rad_s": s[9:12],
-            "rotor_rad_s": s[12:16], "force_n": self._force, "perturbation": self._perturbation(p),
-        })
-
-    def _perturbation(self, p) -> dict:
         if p is not self._last_p:
             self._last_p = p
-            self._p_dict = {"mass": p.mass, "inertia": p.inertia, "thrust": p.thrust, "torque": p.torque}
-        return self._p_dict
+            self._perturbation = samples.Perturbation(p.mass, p.inertia, p.thrust, p.torque)
+        return self._perturbation
+
+    def _state(self, t_us: int, s: list, pert, force) -> samples.State:
+        return samples.State(t_us, 0, s[0:3], s[3:6], s[6:9], s[9:12], s[12:16], force, pert)
 
     def initial(self, v: Vehicle) -> None:
         self._force = v.applied_force_n().tolist()
-        self._state(v.time_us, v.state, v)
+        self.pub.publish_samples("state", [self._state(v.time_us, v.state.tolist(), self._perturbation_of(v),
+                                                       self._force)])
 
     def after_step(self, t0_us: int, n_steps: int, v: Vehicle) -> None:
         """The states of the physics steps just integrated from t0_us."""
         dt = v.physics_dt_us
-        self._force = v.applied_force_n().tolist()
-        for k in range(n_steps):
-            self._step += 1
-            if self._step % self.decimation == 0:
-                self._state(t0_us + (k + 1) * dt, v.substates[k], v)
+        force = self._force = v.applied_force_n().tolist()
+        pert = self._perturbation_of(v)
+        first = self.decimation - 1 - self._step % self.decimation      # the first substep that is due
+        self._step += n_steps
+        if first >= n_steps:
+            return
+        rows = v.substates[first:n_steps:self.decimation].tolist()
+        state = self._state
+        self.pub.publish_samples("state", [state(t0_us + (k + 1) * dt, r, pert, force)
+                                           for k, r in zip(range(first, n_steps, self.decimation), rows)])
 
-    def sensors(self, t_us: int, s: SensorFrame) -> None:
-        self.pub.publish("sensors", t_us, {
-            "gyro_rad_s": list(s.gyro_rad_s), "accel_m_s2": list(s.accel_m_s2), "pressure_hpa": s.pressure_hpa,
-            "baro_alt_m": s.baro_alt_m, "sonar_m": s.sonar_m,
-        })
+    def sensors(self, t_us: int, sensor: np.ndarray) -> None:
+        """The sensor vector of a frame (sitl.sensors layout)."""
+        s = sensor.tolist()
+        sonar = s[8]
+        self.pub.publish_samples("sensors", [samples.Sensors(t_us, 0, s[0:3], s[3:6], s[6], s[7],
+                                                             None if math.isnan(sonar) else sonar)])
 
     def link(self, t_us: int, stats, waiting_s: float, force: bool = False) -> None:
         if force or t_us >= self._next_link_us:

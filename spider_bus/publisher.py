@@ -78,7 +78,9 @@ class TelemetryPublisher:
         self._queued_bytes = 0
         self._last_flush = time.monotonic()
         self._lock = threading.Lock()
-        self._encode = msgspec.json.Encoder(enc_hook=_enc_hook).encode
+        encoder = msgspec.json.Encoder(enc_hook=_enc_hook)
+        self._encode = encoder.encode
+        self._encode_lines = encoder.encode_lines
         self._closed = False
         self._atexit = lambda ref=weakref.ref(self): _close_ref(ref)
         atexit.register(self._atexit)
@@ -127,6 +129,26 @@ class TelemetryPublisher:
             if self._queued_bytes >= BATCH_MAX_BYTES or time.monotonic() - self._last_flush >= BATCH_MAX_AGE_S:
                 self._flush_locked()
         return seq
+
+    def publish_samples(self, topic: str, samples: list) -> None:
+        """Publish msgspec Structs whose first fields are ``t_us`` (sim time, set by the caller) and
+        ``seq`` (assigned here, in order). The hot path: several samples, one encode call, and none
+        of publish()'s dict handling (spider_bus.samples defines the Structs, beside the schemas).
+        """
+        with self._lock:
+            if topic not in self._pubs:
+                self._publisher(topic)
+                self._queued[topic] = []
+            seq = self._seq[topic]
+            for sample in samples:
+                sample.seq = seq
+                seq += 1
+            self._seq[topic] = seq
+            lines = self._encode_lines(samples)           # each line ends in a newline
+            self._queued[topic].append(lines[:-1])
+            self._queued_bytes += len(lines)
+            if self._queued_bytes >= BATCH_MAX_BYTES or time.monotonic() - self._last_flush >= BATCH_MAX_AGE_S:
+                self._flush_locked()
 
     def flush_if_due(self) -> None:
         """Send the queue if its oldest sample waited BATCH_MAX_AGE_S (call it from idle loops)."""

@@ -7,11 +7,13 @@ stamped t_k: the answer that drives the lockstep.
 from __future__ import annotations
 
 import socket
+import struct
 import time
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
+from spider_link import hil_codec
 from spider_link.fastlink import HIL_MESSAGES, FastLink, parse_datagram
 
 from ..estimator import GroundTruthEstimator
@@ -20,7 +22,6 @@ _ODOMETRY = mavlink.MAVLINK_MSG_ID_ODOMETRY
 _DISTANCE = mavlink.MAVLINK_MSG_ID_DISTANCE_SENSOR
 
 MOTOR_CMD_FULL = 500.0
-_ZEROS12 = [0.0] * 12
 
 
 class HilClient:
@@ -28,7 +29,8 @@ class HilClient:
         self.sim_addr = (host, sim_port)
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind((host, 0))
-        self.sock.setblocking(False)
+        self.sock.settimeout(None)      # blocking: receive() passes MSG_DONTWAIT where it must not wait
+        self._flow_timeout_s = None
         self.mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=mavlink.MAV_COMP_ID_AUTOPILOT1)
         self.mav.robust_parsing = True
         # HIL_SENSOR is read by no estimator here (ground truth comes from ODOMETRY): skip its decoding
@@ -40,6 +42,14 @@ class HilClient:
         self.frames = 0
         self.bad_frames = 0
         self.sonar_m: float | None = None
+        self.sysid = sysid
+        self.seq = 0
+        # the compiled hot path (spider_link.hil_codec) works in these preallocated buffers
+        self._in = np.zeros(65536, np.uint8)
+        self._out = hil_codec.new_frame_buffer()
+        self._out_view = memoryview(self._out)
+        self._scratch = hil_codec.new_scratch()
+        self._odometry = np.zeros(hil_codec.ODOMETRY_VEC_LEN)
 
     def wake(self) -> None:
         """HEARTBEAT to the simulator, as PX4 does, until frames flow (at most twice a second)."""
@@ -55,66 +65,84 @@ class HilClient:
         except OSError:
             pass      # the simulator is not up yet
 
-    def receive(self) -> list[tuple[int, np.ndarray]]:
+    def receive(self, flags: int = socket.MSG_DONTWAIT) -> list[tuple[int, np.ndarray]]:
         """Frames that arrived: (t_us, measurement) for each ODOMETRY.
 
         Returns as soon as a datagram held a frame: in lockstep there is never a second one waiting,
-        and not asking again saves a failing recvfrom per frame.
+        and not asking again saves a failing recvfrom per frame. A plain frame is read by the compiled
+        codec; anything else goes to the general parser, which reports what is malformed.
         """
         frames = []
         while not frames:
             try:
-                data, addr = self.sock.recvfrom(65536)
-            except (BlockingIOError, socket.timeout):
+                n, _addr = self.sock.recvfrom_into(self._in, 0, flags)
+            except (BlockingIOError, socket.timeout, InterruptedError):
                 return frames
             except OSError:
                 return frames
-            known, rest = self.fast.unpack(data)
-            for msg_id, _, _, msg in known:
-                if msg_id == _ODOMETRY:
-                    frames.append((int(msg.time_usec), self.estimator.on_odometry(msg)))
-                    self.frames += 1
-                elif msg_id == _DISTANCE:
-                    self.sonar_m = msg.current_distance * 0.01
-            if not rest:
-                continue
-            try:
-                msgs, leftover = parse_datagram(self.mav, rest)
-                if leftover:
-                    self.bad_frames += 1
-                    self.log(f"HIL frame cut short ({leftover} bytes, ignored)")
-            except Exception as exc:
-                self.bad_frames += 1
-                self.log(f"unparsable HIL datagram: {exc}")
-                continue
-            for msg in msgs:
-                kind = msg.get_type()
-                if kind == "ODOMETRY":
-                    frames.append((int(msg.time_usec), self.estimator.on_odometry(msg)))
-                    self.frames += 1
-                elif kind == "DISTANCE_SENSOR":
-                    self.sonar_m = msg.current_distance * 0.01
-                elif kind == "COMMAND_ACK" and msg.result != mavlink.MAV_RESULT_ACCEPTED:
-                    # the autopilot validated it first, so a refusal here means the two disagree: say so
-                    self.log(f"the simulator refused world command {msg.command} (result {msg.result})")
-                elif kind == "BAD_DATA":
-                    self.bad_frames += 1
+            t_us = hil_codec.unpack_sensor_frame(self._in, n, self._scratch, self._odometry)
+            if t_us >= 0:
+                self.frames += 1
+                sonar = self._odometry[hil_codec.O_SONAR_M]
+                if sonar == sonar:          # not NaN: a DISTANCE_SENSOR came with the frame
+                    self.sonar_m = sonar
+                return [(t_us, self.estimator.on_odometry_vector(self._odometry))]
+            self._receive_general(bytes(self._in[:n]), frames)
         return frames
 
+    def _receive_general(self, data: bytes, frames: list) -> None:
+        known, rest = self.fast.unpack(data)
+        for msg_id, _, _, msg in known:
+            if msg_id == _ODOMETRY:
+                frames.append((int(msg.time_usec), self.estimator.on_odometry(msg)))
+                self.frames += 1
+            elif msg_id == _DISTANCE:
+                self.sonar_m = msg.current_distance * 0.01
+        if not rest:
+            return
+        try:
+            msgs, leftover = parse_datagram(self.mav, rest)
+            if leftover:
+                self.bad_frames += 1
+                self.log(f"HIL frame cut short ({leftover} bytes, ignored)")
+        except Exception as exc:
+            self.bad_frames += 1
+            self.log(f"unparsable HIL datagram: {exc}")
+            return
+        for msg in msgs:
+            kind = msg.get_type()
+            if kind == "ODOMETRY":
+                frames.append((int(msg.time_usec), self.estimator.on_odometry(msg)))
+                self.frames += 1
+            elif kind == "DISTANCE_SENSOR":
+                self.sonar_m = msg.current_distance * 0.01
+            elif kind == "COMMAND_ACK" and msg.result != mavlink.MAV_RESULT_ACCEPTED:
+                # the autopilot validated it first, so a refusal here means the two disagree: say so
+                self.log(f"the simulator refused world command {msg.command} (result {msg.result})")
+            elif kind == "BAD_DATA":
+                self.bad_frames += 1
+
     def spin(self, duration_s: float) -> list[tuple[int, np.ndarray]]:
-        """Busy-poll for a frame for up to duration_s (the socket is non-blocking)."""
+        """Busy-poll for a frame for up to duration_s."""
         end = time.perf_counter() + duration_s
         while time.perf_counter() < end:
-            frames = self.receive()
+            frames = self.receive(socket.MSG_DONTWAIT)
             if frames:
                 return frames
         return []
 
+    def receive_flowing(self, timeout_s: float) -> list[tuple[int, np.ndarray]]:
+        """Block for the next frame, up to timeout_s (a kernel timeout: one system call a frame)."""
+        if self._flow_timeout_s != timeout_s:
+            self._flow_timeout_s = timeout_s
+            self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVTIMEO, struct.pack("ll", 0, int(timeout_s * 1e6)))
+        return self.receive(0)
+
     def send_actuators(self, t_us: int, motor_cmd: np.ndarray) -> None:
-        c = motor_cmd.tolist()
-        controls = [c[0] / MOTOR_CMD_FULL, c[1] / MOTOR_CMD_FULL, c[2] / MOTOR_CMD_FULL, c[3] / MOTOR_CMD_FULL] + _ZEROS12
-        armed = mavlink.MAV_MODE_FLAG_SAFETY_ARMED if c[0] or c[1] or c[2] or c[3] else 0
-        self._sendto(self.fast.pack(mavlink.MAVLink_hil_actuator_controls_message, t_us, controls, armed, 0))
+        n = hil_codec.pack_actuator_frame(self._out, self._scratch, self.seq, self.sysid,
+                                          mavlink.MAV_COMP_ID_AUTOPILOT1, t_us, motor_cmd, MOTOR_CMD_FULL)
+        self.seq = (self.seq + 1) & 0xFF
+        self._sendto(self._out_view[:n])
 
     def send_world_command(self, command: int, params: tuple[float, ...]) -> None:
         p = list(params) + [0.0] * (7 - len(params))

@@ -1,0 +1,285 @@
+"""Compiled MAVLink 2 framing of the lockstep HIL frame: the hot path of every exchange.
+
+In lockstep the two processes alternate, so every microsecond of Python on either side of an
+exchange is paid 25,000 times a square flight (and paid again in caches the other process cooled).
+These numba kernels turn one whole HIL frame into bytes, or bytes into numbers, in one call each:
+
+    SITL:      pack_sensor_frame     HIL_SENSOR [+ DISTANCE_SENSOR] + ODOMETRY -> datagram
+               unpack_actuator_frame datagram -> HIL_ACTUATOR_CONTROLS controls, time_usec
+    autopilot: unpack_sensor_frame   datagram -> ODOMETRY (+ sonar), time_usec
+               pack_actuator_frame   motor commands -> HIL_ACTUATOR_CONTROLS datagram
+
+The bytes are exactly pymavlink's (tests/unit/test_link_codec.py compares them both ways). A
+datagram a kernel does not recognise in full (another message, a signed or damaged frame, a value
+out of range) is not half-read: the unpack kernels return NOT_A_FRAME and the caller hands the
+datagram to the general parser (spider_link.fastlink / pymavlink), which reports what is wrong.
+
+Wire layouts (MAVLink common.xml; fields in wire order, byte offsets in the payload):
+    HIL_SENSOR (107, 65 B, crc extra 108): time_usec u64 @0; xacc yacc zacc @8,12,16;
+        xgyro ygyro zgyro @20,24,28; xmag ymag zmag @32,36,40; abs_pressure @44; diff_pressure @48;
+        pressure_alt @52; temperature @56 (f32); fields_updated u32 @60; id u8 @64
+    ODOMETRY (331, 233 B, crc extra 91): time_usec u64 @0; x y z @8,12,16; q[4] @20; vx vy vz
+        @36,40,44; rollspeed pitchspeed yawspeed @48,52,56; pose_covariance[21] @60;
+        velocity_covariance[21] @144 (f32); frame_id @228, child_frame_id @229, reset_counter @230,
+        estimator_type @231 (u8), quality i8 @232
+    DISTANCE_SENSOR (132, 39 B, crc extra 85): time_boot_ms u32 @0; min_distance max_distance
+        current_distance u16 @4,6,8 [cm]; type @10, id @11, orientation @12, covariance @13 (u8);
+        horizontal_fov vertical_fov f32 @14,18; quaternion[4] f32 @22; signal_quality u8 @38
+    HIL_ACTUATOR_CONTROLS (93, 81 B, crc extra 47): time_usec u64 @0; flags u64 @8;
+        controls[16] f32 @16; mode u8 @80 (MAV_MODE: the armed flag)
+Frame: 0xFD, payload length (trailing zero bytes trimmed, at least 1), incompat 0, compat 0, seq,
+sysid, compid, msgid (3 bytes LE), payload, CRC-16/MCRF4XX over bytes 1.. and the crc extra (LE).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+MAGIC_V2 = 0xFD
+HEADER_LEN = 10
+NOT_A_FRAME = -1               # unpack kernels: the datagram needs the general parser
+
+HIL_SENSOR_ID, HIL_SENSOR_LEN, HIL_SENSOR_CRC = 107, 65, 108
+ODOMETRY_ID, ODOMETRY_LEN, ODOMETRY_CRC = 331, 233, 91
+DISTANCE_SENSOR_ID, DISTANCE_SENSOR_LEN, DISTANCE_SENSOR_CRC = 132, 39, 85
+HIL_ACTUATOR_CONTROLS_ID, HIL_ACTUATOR_CONTROLS_LEN, HIL_ACTUATOR_CONTROLS_CRC = 93, 81, 47
+
+MAV_FRAME_LOCAL_NED = 1
+MAV_DISTANCE_SENSOR_ULTRASOUND = 1
+MAV_SENSOR_ROTATION_PITCH_270 = 25
+MAV_MODE_FLAG_SAFETY_ARMED = 128
+HIL_SENSOR_FIELDS = 0b1_1010_0011_1111   # acc, gyro, abs_pressure, pressure_alt, temperature
+SONAR_MIN_CM, SONAR_MAX_CM = 44, 400
+
+# The sensor vector the SITL packs (sitl.sensors.Sensors.sample_into writes it):
+S_GYRO, S_ACCEL, S_PRESSURE_HPA, S_BARO_ALT_M, S_SONAR_M, SENSOR_LEN = 0, 3, 6, 7, 8, 9
+# The odometry vector the autopilot unpacks (autopilot.estimator reads it):
+O_POS, O_Q, O_VEL, O_RATES, O_SONAR_M, ODOMETRY_VEC_LEN = 0, 3, 7, 10, 13, 14
+
+SCRATCH_BYTES = 256            # one payload, zero-padded, 8-byte aligned views
+FRAME_BYTES_MAX = 3 * (HEADER_LEN + ODOMETRY_LEN + 2)
+
+
+def new_scratch() -> np.ndarray:
+    return np.zeros(SCRATCH_BYTES, np.uint8)
+
+
+def new_frame_buffer() -> np.ndarray:
+    return np.zeros(FRAME_BYTES_MAX, np.uint8)
+
+
+@njit(cache=True)
+def crc_mcrf4xx(buf, start, end, crc_extra):
+    """CRC-16/MCRF4XX (MAVLink's X.25 accumulate) of buf[start:end] followed by the crc extra byte."""
+    crc = 0xFFFF
+    for i in range(start, end + 1):
+        b = buf[i] if i < end else crc_extra
+        tmp = (b ^ (crc & 0xFF)) & 0xFF
+        tmp = (tmp ^ (tmp << 4)) & 0xFF
+        crc = ((crc >> 8) ^ (tmp << 8) ^ (tmp << 3) ^ (tmp >> 4)) & 0xFFFF
+    return crc
+
+
+@njit(cache=True)
+def _put_frame(out, pos, payload, size, seq, sysid, compid, msg_id, crc_extra):
+    """Frame payload[:size] at out[pos:]; returns the position after it."""
+    plen = size
+    while plen > 1 and payload[plen - 1] == 0:
+        plen -= 1
+    out[pos] = MAGIC_V2
+    out[pos + 1] = plen
+    out[pos + 2] = 0
+    out[pos + 3] = 0
+    out[pos + 4] = seq & 0xFF
+    out[pos + 5] = sysid
+    out[pos + 6] = compid
+    out[pos + 7] = msg_id & 0xFF
+    out[pos + 8] = (msg_id >> 8) & 0xFF
+    out[pos + 9] = (msg_id >> 16) & 0xFF
+    for k in range(plen):
+        out[pos + HEADER_LEN + k] = payload[k]
+    end = pos + HEADER_LEN + plen
+    crc = crc_mcrf4xx(out, pos + 1, end, crc_extra)
+    out[end] = crc & 0xFF
+    out[end + 1] = crc >> 8
+    return end + 2
+
+
+@njit(cache=True)
+def euler_to_quaternion(phi, theta, psi, q):
+    """ZYX Euler angles [rad] -> unit quaternion (w, x, y, z), body FRD -> NED, into q[0:4]."""
+    cr, sr = math.cos(phi / 2), math.sin(phi / 2)
+    cp, sp = math.cos(theta / 2), math.sin(theta / 2)
+    cy, sy = math.cos(psi / 2), math.sin(psi / 2)
+    q[0] = cr * cp * cy + sr * sp * sy
+    q[1] = sr * cp * cy - cr * sp * sy
+    q[2] = cr * sp * cy + sr * cp * sy
+    q[3] = cr * cp * sy - sr * sp * cy
+
+
+@njit(cache=True)
+def pack_sensor_frame(out, scratch, seq, sysid, compid, t_us, sensor, state, with_sonar):
+    """The SITL's frame for t_us into out: HIL_SENSOR from `sensor` (S_* layout), DISTANCE_SENSOR
+    when with_sonar and the sonar is in range, ODOMETRY (ground truth) from `state` (rigid_body
+    layout: pos, vel NED, Euler ZYX, body rates). Returns (bytes written, frames written)."""
+    f32 = scratch.view(np.float32)
+    u64 = scratch.view(np.uint64)
+    u32 = scratch.view(np.uint32)
+    u16 = scratch.view(np.uint16)
+    # HIL_SENSOR
+    scratch[:] = 0
+    u64[0] = t_us
+    for k in range(3):
+        f32[2 + k] = sensor[S_ACCEL + k]
+        f32[5 + k] = sensor[S_GYRO + k]
+    f32[8] = 0.2                       # xmag, ymag, zmag [gauss]: a fixed field, not read
+    f32[10] = 0.4
+    f32[11] = sensor[S_PRESSURE_HPA]
+    f32[13] = sensor[S_BARO_ALT_M]
+    f32[14] = 20.0                     # temperature [degC]
+    u32[15] = HIL_SENSOR_FIELDS
+    pos = _put_frame(out, 0, scratch, HIL_SENSOR_LEN, seq, sysid, compid, HIL_SENSOR_ID, HIL_SENSOR_CRC)
+    frames = 1
+    sonar_m = sensor[S_SONAR_M]
+    if with_sonar and not math.isnan(sonar_m):
+        scratch[:] = 0
+        u32[0] = t_us // 1000
+        u16[2] = SONAR_MIN_CM
+        u16[3] = SONAR_MAX_CM
+        u16[4] = int(round(sonar_m * 100.0))
+        scratch[10] = MAV_DISTANCE_SENSOR_ULTRASOUND
+        scratch[12] = MAV_SENSOR_ROTATION_PITCH_270
+        pos = _put_frame(out, pos, scratch, DISTANCE_SENSOR_LEN, seq + frames, sysid, compid,
+                         DISTANCE_SENSOR_ID, DISTANCE_SENSOR_CRC)
+        frames += 1
+    # ODOMETRY: pose covariance[0] = NaN says "unknown"; the velocity is in NED (child frame LOCAL_NED)
+    scratch[:] = 0
+    u64[0] = t_us
+    q = np.empty(4)
+    euler_to_quaternion(state[6], state[7], state[8], q)
+    for k in range(3):
+        f32[2 + k] = state[k]
+        f32[9 + k] = state[3 + k]
+        f32[12 + k] = state[9 + k]
+    for k in range(4):
+        f32[5 + k] = q[k]
+    f32[15] = np.nan
+    f32[36] = np.nan
+    scratch[228] = MAV_FRAME_LOCAL_NED
+    scratch[229] = MAV_FRAME_LOCAL_NED
+    pos = _put_frame(out, pos, scratch, ODOMETRY_LEN, seq + frames, sysid, compid, ODOMETRY_ID, ODOMETRY_CRC)
+    return pos, frames + 1
+
+
+@njit(cache=True)
+def pack_actuator_frame(out, scratch, seq, sysid, compid, t_us, motor_cmd, full_scale):
+    """HIL_ACTUATOR_CONTROLS for t_us: controls[0..3] = motor_cmd / full_scale, armed flag when
+    any motor turns. Returns the bytes written."""
+    scratch[:] = 0
+    f32 = scratch.view(np.float32)
+    u64 = scratch.view(np.uint64)
+    u64[0] = t_us
+    armed = False
+    for k in range(4):
+        f32[4 + k] = motor_cmd[k] / full_scale
+        if motor_cmd[k] != 0.0:
+            armed = True
+    if armed:
+        scratch[80] = MAV_MODE_FLAG_SAFETY_ARMED     # mode (MAV_MODE), which carries the armed flag
+    return _put_frame(out, 0, scratch, HIL_ACTUATOR_CONTROLS_LEN, seq, sysid, compid,
+                      HIL_ACTUATOR_CONTROLS_ID, HIL_ACTUATOR_CONTROLS_CRC)
+
+
+@njit(cache=True)
+def _load_payload(buf, start, plen, size, scratch):
+    """Payload at buf[start:start+plen] into scratch, zero-extended to size (MAVLink 2 trimming)."""
+    scratch[:] = 0
+    for k in range(min(plen, size)):
+        scratch[k] = buf[start + k]
+
+
+@njit(cache=True)
+def _frame_end(buf, i, n):
+    """End of the unsigned MAVLink 2 frame at buf[i:], or -1 when it is not one or is cut short."""
+    if n - i < 12 or buf[i] != MAGIC_V2 or buf[i + 2] != 0:
+        return -1
+    end = i + 12 + buf[i + 1]
+    return end if end <= n else -1
+
+
+@njit(cache=True)
+def _crc_ok(buf, i, plen, crc_extra):
+    crc_end = i + HEADER_LEN + plen
+    return crc_mcrf4xx(buf, i + 1, crc_end, crc_extra) == (buf[crc_end] | (buf[crc_end + 1] << 8))
+
+
+@njit(cache=True)
+def unpack_sensor_frame(buf, n, scratch, odometry):
+    """The autopilot's reading of a SITL frame: ODOMETRY into odometry (O_* layout; sonar NaN when
+    no DISTANCE_SENSOR came), its time_usec returned. HIL_SENSOR frames are skipped unread (the
+    ground-truth estimator has no use for them). NOT_A_FRAME when the datagram holds anything else,
+    a bad CRC, or no ODOMETRY."""
+    i = 0
+    t_us = -1
+    odometry[O_SONAR_M] = np.nan
+    f32 = scratch.view(np.float32)
+    u64 = scratch.view(np.uint64)
+    u16 = scratch.view(np.uint16)
+    while i < n:
+        end = _frame_end(buf, i, n)
+        if end < 0:
+            return NOT_A_FRAME
+        plen = buf[i + 1]
+        msg_id = buf[i + 7] | (buf[i + 8] << 8) | (buf[i + 9] << 16)
+        if msg_id == HIL_SENSOR_ID:
+            pass
+        elif msg_id == ODOMETRY_ID:
+            if not _crc_ok(buf, i, plen, ODOMETRY_CRC):
+                return NOT_A_FRAME
+            _load_payload(buf, i + HEADER_LEN, plen, ODOMETRY_LEN, scratch)
+            for k in range(3):
+                odometry[O_POS + k] = f32[2 + k]
+                odometry[O_VEL + k] = f32[9 + k]
+                odometry[O_RATES + k] = f32[12 + k]
+            for k in range(4):
+                odometry[O_Q + k] = f32[5 + k]
+            t_us = np.int64(u64[0])
+        elif msg_id == DISTANCE_SENSOR_ID:
+            if not _crc_ok(buf, i, plen, DISTANCE_SENSOR_CRC):
+                return NOT_A_FRAME
+            _load_payload(buf, i + HEADER_LEN, plen, DISTANCE_SENSOR_LEN, scratch)
+            odometry[O_SONAR_M] = u16[4] * 0.01
+        else:
+            return NOT_A_FRAME
+        i = end
+    return t_us if t_us >= 0 else NOT_A_FRAME
+
+
+@njit(cache=True)
+def unpack_actuator_frame(buf, n, scratch, controls):
+    """The SITL's reading of the autopilot's answer: controls[0..3] of the last HIL_ACTUATOR_CONTROLS,
+    its time_usec returned. NOT_A_FRAME, with controls untouched, when the datagram holds anything
+    else, a bad CRC, or a control outside [0, 1] (NaN included): the general parser then reports it."""
+    f32 = scratch.view(np.float32)
+    u64 = scratch.view(np.uint64)
+    i = 0
+    while i < n:                     # every frame is checked before anything is applied
+        end = _frame_end(buf, i, n)
+        if end < 0:
+            return NOT_A_FRAME
+        plen = buf[i + 1]
+        msg_id = buf[i + 7] | (buf[i + 8] << 8) | (buf[i + 9] << 16)
+        if msg_id != HIL_ACTUATOR_CONTROLS_ID or not _crc_ok(buf, i, plen, HIL_ACTUATOR_CONTROLS_CRC):
+            return NOT_A_FRAME
+        _load_payload(buf, i + HEADER_LEN, plen, HIL_ACTUATOR_CONTROLS_LEN, scratch)
+        for k in range(4):
+            if not (0.0 <= f32[4 + k] <= 1.0):
+                return NOT_A_FRAME
+        i = end
+    if n == 0:
+        return NOT_A_FRAME
+    for k in range(4):               # scratch holds the last frame's payload
+        controls[k] = f32[4 + k]
+    return np.int64(u64[0])
