@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import gc
 import resource
 import math
 import selectors
@@ -9,7 +10,7 @@ import signal
 import sys
 import time
 
-from spider_link.affinity import pin_main_thread
+from spider_link.affinity import keep_helpers_off, pin_main_thread
 
 from .commander import FlightStack
 from .links.gcs import GcsLink
@@ -122,6 +123,8 @@ def main(argv=None) -> int:
         return 1
     tel = None
     if args.zenoh_connect:
+        if args.cpu is not None:
+            keep_helpers_off(args.cpu)      # Zenoh's threads must not preempt the lockstep on its core
         from spider_bus.router import BusUnavailable
         from .telemetry import AutopilotTelemetry
         try:
@@ -133,6 +136,7 @@ def main(argv=None) -> int:
             return 2
     if args.cpu is not None:
         pin_main_thread(args.cpu)
+    gc.freeze()      # what start-up built lives to the end: keep the collector from walking it per frame
     running = True
 
     def stop(signum, frame):
@@ -167,6 +171,8 @@ def main(argv=None) -> int:
             hil.wake()
             gcs.on_idle()
             gcs.poll()
+            if tel:
+                tel.flush_if_due()          # the last steps' samples, when no frame follows
             continue
         hil_ready = False
         for key, _ in ready:

@@ -2,11 +2,12 @@
 from __future__ import annotations
 
 import argparse
+import gc
 import resource
 import signal
 import sys
 
-from spider_link.affinity import pin_main_thread
+from spider_link.affinity import keep_helpers_off, pin_main_thread
 
 from .hil_server import HilServer, StallTimeout
 from .rigid_body import initial_state
@@ -87,6 +88,8 @@ def main(argv=None) -> int:
         return 1
 
     if args.zenoh_connect:
+        if args.cpu is not None:
+            keep_helpers_off(args.cpu)      # Zenoh's threads must not preempt the lockstep on its core
         from spider_bus.router import BusUnavailable
         from .telemetry import SitlTelemetry
         try:
@@ -98,6 +101,7 @@ def main(argv=None) -> int:
 
     if args.cpu is not None:
         pin_main_thread(args.cpu)
+    gc.freeze()      # what start-up built lives to the end: keep the collector from walking it per frame
     def stop(signum, frame):
         server.running = False
     signal.signal(signal.SIGTERM, stop)

@@ -259,6 +259,8 @@ class HilServer:
             self._receive_now()
             if self._got_actuators_for == t_us:
                 break
+            if self.telemetry:
+                self.telemetry.flush_if_due()     # the autopilot is slow: what is kept goes out meanwhile
             waited = time.monotonic() - start
             if waited > self.stall_warn_s and waited - warned_at > self.stall_warn_s:
                 if warned_at == 0.0:

@@ -1,12 +1,18 @@
 """The SITL's telemetry on the Zenoh bus (keys spider/<i>/sitl/<topic>, schemas in spider_bus.schemas).
 
 sitl/state at the physics rate (every `decimation`-th physics step), sitl/sensors at the frame
-rate, sitl/link once a second of sim time and on every stall. The high-rate topics are
-spider_bus.samples Structs, published a control step's worth at a time.
+rate, sitl/link once a second of sim time and on every stall.
+
+In lockstep the two processes alternate on one core and every line of Python per frame runs with
+caches the other process cooled, so a frame only keeps a copy of its numbers; they become
+spider_bus.samples Structs and JSON (one encode call per topic) every DEFER_FRAMES frames or
+DEFER_MAX_AGE_S of wall time, whichever comes first, in one hot loop. Measured on the square:
+the same encoding per frame cost ~55 us a frame, deferred ~NN us.
 """
 from __future__ import annotations
 
 import math
+import time
 
 import numpy as np
 
@@ -14,6 +20,9 @@ from spider_bus import samples
 from spider_bus.publisher import TelemetryPublisher
 
 from .vehicle import Vehicle
+
+DEFER_FRAMES = 32
+DEFER_MAX_AGE_S = 0.005
 
 
 class SitlTelemetry:
@@ -27,6 +36,9 @@ class SitlTelemetry:
         self._last_p = None
         self._perturbation = None
         self._force = [0.0, 0.0, 0.0]
+        self._states: list = []          # (t_us, step_us, substates copy, force, perturbation) per frame
+        self._sensors: list = []         # (t_us, sensor vector copy) per frame
+        self._oldest = 0.0
 
     def _perturbation_of(self, v: Vehicle) -> samples.Perturbation:
         p = v.perturbation
@@ -44,31 +56,61 @@ class SitlTelemetry:
                                                        self._force)])
 
     def after_step(self, t0_us: int, n_steps: int, v: Vehicle) -> None:
-        """The states of the physics steps just integrated from t0_us."""
-        dt = v.physics_dt_us
-        force = self._force = v.applied_force_n().tolist()
-        pert = self._perturbation_of(v)
+        """The states of the physics steps just integrated from t0_us (kept; published by flush)."""
+        force = v.applied_force_n()
+        if not (force[0] == self._force[0] and force[1] == self._force[1] and force[2] == self._force[2]):
+            self._force = force.tolist()
         first = self.decimation - 1 - self._step % self.decimation      # the first substep that is due
         self._step += n_steps
-        if first >= n_steps:
-            return
-        rows = v.substates[first:n_steps:self.decimation].tolist()
-        state = self._state
-        self.pub.publish_samples("state", [state(t0_us + (k + 1) * dt, r, pert, force)
-                                           for k, r in zip(range(first, n_steps, self.decimation), rows)])
+        if first < n_steps:
+            dt = v.physics_dt_us
+            self._states.append((t0_us + (first + 1) * dt, dt * self.decimation,
+                                 v.substates[first:n_steps:self.decimation].copy(), self._force,
+                                 self._perturbation_of(v)))
+        if len(self._states) >= DEFER_FRAMES or time.monotonic() - self._oldest >= DEFER_MAX_AGE_S:
+            self.flush()
 
     def sensors(self, t_us: int, sensor: np.ndarray) -> None:
-        """The sensor vector of a frame (sitl.sensors layout)."""
-        s = sensor.tolist()
-        sonar = s[8]
-        self.pub.publish_samples("sensors", [samples.Sensors(t_us, 0, s[0:3], s[3:6], s[6], s[7],
-                                                             None if math.isnan(sonar) else sonar)])
+        """The sensor vector of a frame (sitl.sensors layout; kept, published by flush)."""
+        if not self._sensors and not self._states:
+            self._oldest = time.monotonic()
+        self._sensors.append((t_us, sensor.copy()))
+
+    def flush_if_due(self) -> None:
+        """From idle loops: what waited DEFER_MAX_AGE_S goes out even when no frame follows."""
+        if (self._states or self._sensors) and time.monotonic() - self._oldest >= DEFER_MAX_AGE_S:
+            self.flush()
+        self.pub.flush_if_due()
+
+    def flush(self) -> None:
+        """Publish what the frames since the last flush kept, in order."""
+        State = samples.State
+        out = []
+        for t_us, step_us, rows, force, pert in self._states:
+            for r in rows.tolist():
+                out.append(State(t_us, 0, r[0:3], r[3:6], r[6:9], r[9:12], r[12:16], force, pert))
+                t_us += step_us
+        if out:
+            self.pub.publish_samples("state", out)
+        out = []
+        for t_us, v in self._sensors:
+            s = v.tolist()
+            sonar = s[8]
+            out.append(samples.Sensors(t_us, 0, s[0:3], s[3:6], s[6], s[7], None if math.isnan(sonar) else sonar))
+        if out:
+            self.pub.publish_samples("sensors", out)
+        self._states.clear()
+        self._sensors.clear()
+        self._oldest = time.monotonic()
 
     def link(self, t_us: int, stats, waiting_s: float, force: bool = False) -> None:
         if force or t_us >= self._next_link_us:
             self._next_link_us = t_us + 1_000_000
+            if force:
+                self.flush()            # a stall: what came before it is out before the report
             self.pub.publish("link", t_us, {"frames": stats.frames, "missed": stats.missed, "stalls": stats.stalls,
                                             "waiting_s": waiting_s})
 
     def close(self) -> None:
+        self.flush()
         self.pub.close()

@@ -12,3 +12,15 @@ def pin_main_thread(cpu: int) -> None:
         os.sched_setaffinity(0, {cpu})
     except (OSError, ValueError) as exc:
         print(f"cannot pin to core {cpu}: {exc}", file=sys.stderr)
+
+
+def keep_helpers_off(cpu: int) -> None:
+    """Move the calling thread, and so every thread it starts from now on (Zenoh's I/O runtime),
+    to the cores other than `cpu`; pin_main_thread(cpu) afterwards puts the caller back alone on it.
+    A no-op on a single-core machine."""
+    try:
+        others = os.sched_getaffinity(0) - {cpu}
+        if others:
+            os.sched_setaffinity(0, others)
+    except (OSError, ValueError) as exc:
+        print(f"cannot keep helper threads off core {cpu}: {exc}", file=sys.stderr)

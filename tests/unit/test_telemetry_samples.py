@@ -63,6 +63,7 @@ def test_sitl_state_and_sensor_samples_follow_their_schemas(monkeypatch, decimat
         tel.sensors(t0, sensors.sample_into(v.state, v.acceleration_ned(), np.empty(SENSOR_LEN)))
         v.step(np.full(4, 260.0), 5)
         tel.after_step(t0, 5, v)
+    tel.flush()
     sent = tel.pub.sent
     check("sitl", sent)
     times = [o["t_us"] for o in sent["state"]]
@@ -88,9 +89,33 @@ def test_autopilot_control_samples_follow_their_schema(monkeypatch, law):
     for k in range(1, 5):
         st.update(5000 * k, m)
         tel.control(5000 * k, st)
+    tel.flush()
     sent = tel.pub.sent
     check("autopilot", sent)
     z = sent["control"][-1]["loops"]["Z"]
     assert z["ref"] == pytest.approx(1.0) and z["meas"] == 0.0 and z["error"] == pytest.approx(1.0)
     assert (z["s"] is None) == (law == "pid") and (z["k_a"] is None) == (law != "masmc")
     assert sent["control"][-1]["mode"] == "TAKEOFF"
+
+
+def test_deferred_samples_go_out_in_order_after_a_batch_or_on_close(monkeypatch):
+    from sitl.telemetry import DEFER_FRAMES
+    monkeypatch.setattr(sitl_tel, "TelemetryPublisher", RecordingPublisher)
+    monkeypatch.setattr(sitl_tel, "DEFER_MAX_AGE_S", 3600.0)        # only the frame count flushes here
+    tel = sitl_tel.SitlTelemetry(0, None)
+    v = Vehicle()
+    v.record_substeps = True
+    tel.initial(v)
+    sensors = Sensors()
+    for k in range(DEFER_FRAMES + 3):
+        t0 = v.time_us
+        tel.sensors(t0, sensors.sample_into(v.state, v.acceleration_ned(), np.empty(SENSOR_LEN)))
+        v.step(np.full(4, 260.0), 5)
+        tel.after_step(t0, 5, v)
+        if k == DEFER_FRAMES - 2:
+            assert len(tel.pub.sent["state"]) == 1                     # the initial state only
+    assert len(tel.pub.sent["sensors"]) == DEFER_FRAMES
+    tel.close()
+    states = [o["t_us"] for o in tel.pub.sent["state"]]
+    assert states == list(range(0, 5000 * (DEFER_FRAMES + 3) + 1, 1000))
+    assert len(tel.pub.sent["sensors"]) == DEFER_FRAMES + 3
