@@ -26,7 +26,13 @@ def _add_paper(sub: argparse._SubParsersAction) -> None:
                    help="compose the SITL vehicle and the autopilot in this process (no sockets)")
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output directory (created)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
-    p.add_argument("--instance", "-i", type=int, default=None, help="stack instance (default: a free one)")
+    p.add_argument("--instance", "-i", type=int, default=None,
+                   help="first stack instance (default: a free one); parallel stacks take the next free ones")
+    p.add_argument("--jobs", "-j", type=int, default=None, metavar="N",
+                   help="stack flights at once (default: one per core; 1 = one after another)")
+    p.add_argument("--state-decimation", type=int, default=5, metavar="N",
+                   help="stack flights: capture sitl/state every N-th physics step (default 5 = the control "
+                        "steps, all the evaluation reads; 1 = 1 kHz)")
     p.add_argument("--cases", nargs="+", default=None, metavar="CASE",
                    help="only these cases (altitude_step rangeability square perturbed_step perturbed_square disturbance)")
     p.set_defaults(func=_cmd_paper)
@@ -37,7 +43,7 @@ def _cmd_paper(args: argparse.Namespace) -> int:
 
     try:
         out = run_paper(args.out, in_process=args.in_process, progress=not args.no_progress, instance=args.instance,
-                        cases=args.cases)
+                        cases=args.cases, jobs=args.jobs, state_decimation=args.state_decimation)
     except ValueError as exc:
         print(f"spider-gcs paper: {exc}", file=sys.stderr)
         return 2

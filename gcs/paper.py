@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import sys
 import time
 from dataclasses import dataclass
@@ -414,12 +415,14 @@ def _rel_diff(a, b) -> float | None:
 
 
 def run_paper(out_dir: Path, in_process: bool = True, progress: bool = True, instance: int | None = None,
-              cases: list[str] | None = None) -> dict:
+              cases: list[str] | None = None, jobs: int | None = None, state_decimation: int = 5) -> dict:
     """Fly every paper experiment x variant x controller, write results.json, tables.md and figures.
 
-    in_process=False flies each through the real lockstep stack (gcs.stack_runner), evaluates it
-    from its capture (out_dir/captures), and also runs the in-process runner to report the largest
-    relative difference between the two (meta.stack_vs_inprocess).
+    in_process=False flies each through the real lockstep stack (gcs.stack_runner), `jobs` stacks at
+    a time (default: one per core), evaluates it from its capture (out_dir/captures), and also runs
+    the in-process runner to report the largest relative difference between the two
+    (meta.stack_vs_inprocess). The captures hold sitl/state every `state_decimation`-th physics step
+    (default 5: at the control steps, which is what the evaluation reads).
 
     Returns {"results": case -> variant -> controller -> metric -> value, "meta": wall times and
     flight facts, "tables_md": the tables as markdown, "files": the paths written}.
@@ -438,32 +441,50 @@ def run_paper(out_dir: Path, in_process: bool = True, progress: bool = True, ins
     worst = [0.0, None, None, None]
     if not in_process:
         from .launcher import free_instance
-        from .stack_runner import fly_experiment_stack
+        from .stack_runner import fly_experiments_stack
         instance = free_instance() if instance is None else instance
+        jobs = max(1, os.cpu_count() or 1) if jobs is None else int(jobs)
+        if jobs < 1:
+            raise ValueError(f"--jobs {jobs}: at least 1 flight at a time")
+        if state_decimation < 1:
+            raise ValueError(f"--state-decimation {state_decimation}: must be >= 1")
     flights_meta: dict = {}
     written: list[Path] = []
     gains: dict = {}
     flight_wall = figure_wall = 0.0
+    flown: dict = {}
     with tqdm(total=n_flights, desc="paper", unit="flight", file=sys.stderr, disable=not progress,
               dynamic_ncols=True) as bar:
+        if not in_process:
+            # the stack flights first, `jobs` at a time; tables and figures from their captures below
+            tasks = [(exp, controller, variant) for exp in experiments for variant in exp.variants
+                     for controller in CONTROLLERS]
+            t0 = time.perf_counter()
+            for k, result in fly_experiments_stack(tasks, out_dir / "captures", jobs, instance, state_decimation):
+                exp, controller, variant = tasks[k]
+                # the in-process reference of the flight, while the stacks fly the next ones
+                reference = evaluate(exp.metrics, fly_experiment(exp, controller, variant).samples())
+                flown[(exp.name, variant, controller)] = (*result, reference)
+                bar.set_postfix_str(f"{exp.name}/{variant}/{controller}")
+                bar.update(1)
+            flight_wall = time.perf_counter() - t0
         for exp in experiments:
             records: dict[str, dict[str, FlightRecord]] = {}
             for variant in exp.variants:
                 for controller in CONTROLLERS:
-                    bar.set_postfix_str(f"{exp.name}/{variant}/{controller}")
-                    t0 = time.perf_counter()
                     if in_process:
+                        bar.set_postfix_str(f"{exp.name}/{variant}/{controller}")
+                        t0 = time.perf_counter()
                         rec = fly_experiment(exp, controller, variant)
+                        wall = time.perf_counter() - t0
+                        flight_wall += wall
+                        bar.update(1)
                     else:
-                        rec, capture_path, report = fly_experiment_stack(exp, controller, variant, instance,
-                                                                         out_dir / "captures")
-                        captures[str(capture_path)] = report
-                    wall = time.perf_counter() - t0
-                    flight_wall += wall
+                        rec, capture_path, report, wall, ref = flown.pop((exp.name, variant, controller))
+                        captures[capture_path] = report
                     ours = evaluate(exp.metrics, rec.samples())
                     results.setdefault(exp.name, {}).setdefault(variant, {})[controller] = ours
                     if not in_process:
-                        ref = evaluate(exp.metrics, fly_experiment(exp, controller, variant).samples())
                         inprocess_results.setdefault(exp.name, {}).setdefault(variant, {})[controller] = ref
                         for k, v in ours.items():
                             d = _rel_diff(v, ref.get(k))
@@ -474,7 +495,6 @@ def run_paper(out_dir: Path, in_process: bool = True, progress: bool = True, ins
                         "wall_s": wall, "sim_s": sim_s, "real_time_factor": sim_s / wall if wall > 0 else None,
                         "completed": bool(rec.completed), "samples": int(rec.t_s.size)}
                     records.setdefault(variant, {})[controller] = rec
-                    bar.update(1)
             t0 = time.perf_counter()
             _case_figures(exp, records, out_dir, written)
             if exp.name in ("altitude_step", "square"):
@@ -493,6 +513,7 @@ def run_paper(out_dir: Path, in_process: bool = True, progress: bool = True, ins
     (out_dir / "tables.md").write_text(tables_md)
     written.append(out_dir / "tables.md")
     meta = {"in_process": in_process, "flights": n_flights, "controllers": list(CONTROLLERS),
+            "jobs": 1 if in_process else jobs, "state_decimation": None if in_process else state_decimation,
             "wall_s": {"total": time.perf_counter() - t_start, "flights": flight_wall, "figures": figure_wall},
             "flight": flights_meta}
     if not in_process:

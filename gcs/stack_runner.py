@@ -7,6 +7,9 @@ it), everything captured from Zenoh to MCAP, and the record rebuilt from that ca
 """
 from __future__ import annotations
 
+import multiprocessing
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
 from autopilot.mission_item import USER_2
@@ -15,15 +18,18 @@ from sitl.vehicle_params import Perturbation
 from .experiments import Experiment
 from .fly import fly_mission
 from .inprocess import FlightRecord, experiment_params
-from .launcher import Stack, StackConfig, ports
+from .launcher import Stack, StackConfig, free_instance, ports
 from .telemetry.capture import Capture
 from .telemetry.report import record_from_capture
 from .vehicle_client import VehicleClient
 
 
 def fly_experiment_stack(exp: Experiment, controller: str, variant: str, instance: int, log_dir: Path,
-                         timeout_s: float = 300.0) -> tuple[FlightRecord, Path, dict]:
-    """Returns (record from the capture, capture path, completeness report)."""
+                         timeout_s: float = 300.0, state_decimation: int = 1) -> tuple[FlightRecord, Path, dict]:
+    """Returns (record from the capture, capture path, completeness report).
+
+    state_decimation: the SITL publishes sitl/state every N-th physics step (1 = 1 kHz); at 5 it is
+    the control rate, every sample the evaluation reads (states at the control steps) and no more."""
     log_dir.mkdir(parents=True, exist_ok=True)
     path = log_dir / f"{exp.name}-{variant}-{controller}.mcap"
     capture: list[Capture] = []
@@ -32,7 +38,8 @@ def fly_experiment_stack(exp: Experiment, controller: str, variant: str, instanc
         capture.append(Capture(path, keys=f"spider/{instance}/**", connect=endpoint))
 
     wanted = experiment_params(exp, controller, variant).as_dict()
-    stack = Stack(StackConfig(instance=instance, controller=controller), on_bus=on_bus)
+    stack = Stack(StackConfig(instance=instance, controller=controller,
+                              sitl_args=["--state-decimation", str(state_decimation)]), on_bus=on_bus)
     report = None
     try:
         stack.start()
@@ -51,7 +58,63 @@ def fly_experiment_stack(exp: Experiment, controller: str, variant: str, instanc
     finally:
         stack.stop()
         if capture:
-            capture[0].wait_idle(idle_s=0.3, timeout_s=10.0)
+            capture[0].wait_idle(idle_s=0.1, timeout_s=10.0)
             report = capture[0].finish()
         stack.close_bus()
     return record_from_capture(path), path, report
+
+
+# ---- several flights at once --------------------------------------------------------------------
+# Each worker is a process of its own (the capture and the MAVLink client are Python threads: two
+# flights' worth in one interpreter would share one GIL) with an instance of its own; consecutive
+# instances pin their stacks to different cores (launcher: core = instance mod ncpu).
+_worker_instance: int | None = None
+
+
+def _worker_init(instances) -> None:
+    global _worker_instance
+    _worker_instance = instances.get(timeout=30)
+
+
+def _fly_task(exp_path: str, controller: str, variant: str, log_dir: str, state_decimation: int):
+    from .experiments import load_experiment
+    t0 = time.perf_counter()
+    rec, path, report = fly_experiment_stack(load_experiment(exp_path), controller, variant, _worker_instance,
+                                             Path(log_dir), state_decimation=state_decimation)
+    return rec, str(path), report, time.perf_counter() - t0
+
+
+def fly_experiments_stack(tasks: list[tuple[Experiment, str, str]], log_dir: Path, jobs: int, first_instance: int,
+                          state_decimation: int = 1):
+    """Fly (experiment, controller, variant) tasks through `jobs` stacks at once; yields
+    (task index, (record, capture path, report, wall s)) as flights finish. The longest flights go
+    first, so the last to finish is a short one. jobs=1 flies them one after another in this process."""
+    order = sorted(range(len(tasks)), key=lambda k: -tasks[k][0].max_duration_s)
+    if jobs <= 1:
+        for k in order:
+            exp, controller, variant = tasks[k]
+            t0 = time.perf_counter()
+            rec, path, report = fly_experiment_stack(exp, controller, variant, first_instance, log_dir,
+                                                     state_decimation=state_decimation)
+            yield k, (rec, str(path), report, time.perf_counter() - t0)
+        return
+    ctx = multiprocessing.get_context("spawn")
+    instances = ctx.Queue()
+    i = first_instance
+    for _ in range(jobs):
+        i = free_instance(i)
+        instances.put(i)
+        i += 1
+    with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=_worker_init,
+                             initargs=(instances,)) as pool:
+        futures = {pool.submit(_fly_task, str(tasks[k][0].path), tasks[k][1], tasks[k][2], str(log_dir),
+                               state_decimation): k
+                   for k in order}
+        try:
+            for fut in as_completed(futures):
+                yield futures[fut], fut.result()
+        except BaseException:
+            for fut in futures:
+                fut.cancel()
+            raise
+

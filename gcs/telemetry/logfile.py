@@ -161,11 +161,22 @@ def iter_raw(path, *, allow_truncated: bool = False,
         raise TruncatedLogError(f"{path}: {state.error}; gcs.telemetry.logfile.recover() salvages it")
 
 
-def read_messages(path, *, allow_truncated: bool = False) -> Iterator[tuple[str, dict | None, int, dict]]:
-    """``(topic, schema_dict, log_time_ns, payload_dict)`` in file order (see iter_raw)."""
+def read_messages(path, *, allow_truncated: bool = False,
+                  kinds: frozenset[str] | None = None) -> Iterator[tuple[str, dict | None, int, dict]]:
+    """``(topic, schema_dict, log_time_ns, payload_dict)`` in file order (see iter_raw).
+
+    kinds: only topics ending in one of these ``<source>/<topic>`` (e.g. ``autopilot/control``);
+    the others are not decoded at all."""
     schema_cache: dict[int, dict | None] = {}
+    wanted: dict[str, bool] = {}
     decode = msgspec.json.Decoder().decode
     for channel, schema, message in iter_raw(path, allow_truncated=allow_truncated):
+        if kinds is not None:
+            keep = wanted.get(channel.topic)
+            if keep is None:
+                keep = wanted[channel.topic] = "/".join(channel.topic.split("/")[-2:]) in kinds
+            if not keep:
+                continue
         sid = channel.schema_id
         if sid not in schema_cache:
             schema_cache[sid] = (json.loads(schema.data)

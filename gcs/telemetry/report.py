@@ -19,11 +19,14 @@ from .logfile import read_messages
 AXES = ("X", "Y", "Z", "ROLL", "PITCH", "YAW")
 
 
+_RECORD_KINDS = frozenset(("autopilot/control", "sitl/state"))
+
+
 def record_from_capture(path, instance: int | None = None, allow_truncated: bool = False) -> FlightRecord:
     """The flight in a capture as a FlightRecord (positions and angles as the autopilot measured them)."""
     control, state_by_t = [], {}
     seen: set[str] = set()
-    for topic, _schema, _log_time, msg in read_messages(path, allow_truncated=allow_truncated):
+    for topic, _schema, _log_time, msg in read_messages(path, allow_truncated=allow_truncated, kinds=_RECORD_KINDS):
         parts = topic.split("/")
         if len(parts) != 4 or (instance is not None and parts[1] != str(instance)):
             continue
