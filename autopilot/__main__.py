@@ -16,6 +16,7 @@ from .commander import FlightStack
 from .links.gcs import GcsLink
 from .links.hil import HilClient
 from .mission_item import USER_1, USER_2
+from .param_file import load_param_file
 from .params import LAW_NAMES, ParamError, ParamStore
 
 HIL_BASE_PORT = 4560
@@ -40,24 +41,6 @@ def validate_world_command(command: int, params) -> None:
         for name, v in zip(("mass", "inertia", "thrust", "torque"), params[:4]):
             if not math.isfinite(v) or not 0.5 <= v <= 2.0:
                 raise ValueError(f"{name} scale {v!r} outside [0.5, 2.0]")
-
-
-def load_param_file(path: str) -> dict[str, float]:
-    """MAVProxy `param save` format: 'NAME VALUE' per line, '#' comments."""
-    values = {}
-    with open(path) as f:
-        for n, line in enumerate(f, 1):
-            line = line.split("#", 1)[0].strip()
-            if not line:
-                continue
-            parts = line.replace(",", " ").split()
-            if len(parts) < 2:
-                raise ValueError(f"{path}:{n}: expected 'NAME VALUE'")
-            try:
-                values[parts[0]] = float(parts[1])
-            except ValueError:
-                raise ValueError(f"{path}:{n}: value {parts[1]!r} is not a number") from None
-    return values
 
 
 def _fly_frames(frames, stack: FlightStack, gcs: GcsLink, hil: HilClient, tel=None) -> None:

@@ -293,6 +293,15 @@ def _cmd_param(args) -> int:
         print(f"spider-gcs param {args.action}: expected {want} argument(s)", file=sys.stderr)
         return 2
 
+    loaded: dict[str, float] = {}
+    if args.action == "load":                 # read (and reject) the file before connecting
+        from autopilot.param_file import load_param_file
+        try:
+            loaded = load_param_file(args.args[0])
+        except (OSError, ValueError) as exc:
+            print(f"spider-gcs param load: {exc}", file=sys.stderr)
+            return 2
+
     def act(c):
         if args.action == "get":
             print(f"{args.args[0]} {c.param_get(args.args[0]):.9g}")
@@ -305,11 +314,9 @@ def _cmd_param(args) -> int:
                     f.write(f"{name:<16} {values[name]:.9g}\n")
             print(f"saved {len(values)} parameters to {args.args[0]}")
         else:
-            from autopilot.__main__ import load_param_file
-            values = load_param_file(args.args[0])
-            for name, value in values.items():
+            for name, value in loaded.items():
                 c.param_set(name, value)
-            print(f"loaded {len(values)} parameters from {args.args[0]}")
+            print(f"loaded {len(loaded)} parameters from {args.args[0]}")
     return _with_client(args, act)
 
 

@@ -434,6 +434,12 @@ def test_bad_command_lines_exit_2_with_a_message(tmp_path):
     res = run([str(BIN / "spider-gcs"), "fly", str(missing)], timeout_s=30)
     assert res.returncode == 2, res
     assert "missing.waypoints" in res.stderr, res.stderr
+    bad = tmp_path / "bad.parm"
+    bad.write_text("MASMC_Z_K 8.5\nALT_CTRL one\n")
+    res = run([str(BIN / "spider-gcs"), "param", "load", str(bad), "--connect", "udpin:127.0.0.1:9"], timeout_s=30)
+    assert res.returncode == 2 and "bad.parm:2" in res.stderr, res       # refused before any connection
+    res = run([str(BIN / "spider-gcs"), "paper", "--out", str(tmp_path / "p"), "--jobs", "0"], timeout_s=30)
+    assert res.returncode == 2 and "--jobs 0" in res.stderr, res
 
 
 # ---- one frame must not spoil the next: the UDP datagram is the unit -------------------------------
