@@ -23,6 +23,8 @@ import sys
 import time
 from dataclasses import dataclass, field
 
+from spider_link.affinity import keep_helpers_off
+
 PR_SET_PDEATHSIG = 1
 MAV_STATE_STANDBY = 3
 
@@ -139,7 +141,11 @@ class Stack:
         if lockstep and cpu is None and c.spin_us > 0:
             sitl += ["--spin-us", str(c.spin_us)]
             ap += ["--spin-us", str(c.spin_us)]
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        env = dict(os.environ, PYTHONUNBUFFERED="1", OPENBLAS_NUM_THREADS="1")
+        if cpu is not None:
+            # the ground side (this thread, and the router and capture threads it starts) keeps off
+            # the lockstep core too
+            keep_helpers_off(cpu)
         try:
             if c.telemetry:
                 self._start_bus()
