@@ -26,20 +26,21 @@ from dataclasses import dataclass, field
 from spider_link.affinity import keep_helpers_off
 
 PR_SET_PDEATHSIG = 1
+_START_CPUS = os.sched_getaffinity(0)     # before any Stack narrows this process's threads
 MAV_STATE_STANDBY = 3
 
 
-def _child_setup(cpu: int | None = None):
-    """preexec_fn for a child: die with the launcher even if it is SIGKILLed (no orphans), and
-    optionally pin the whole process to one core."""
+def _child_setup(cpus: set[int] | None = None):
+    """preexec_fn for a child: die with the launcher even if it is SIGKILLed (no orphans), and run
+    on `cpus` (a child inherits the forking thread's affinity, which the launcher may have narrowed)."""
     def setup():
         try:
             ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
         except OSError:
             pass
-        if cpu is not None:
+        if cpus:
             try:
-                os.sched_setaffinity(0, {cpu})
+                os.sched_setaffinity(0, cpus)
             except OSError:
                 pass
     return setup
@@ -142,6 +143,7 @@ class Stack:
             sitl += ["--spin-us", str(c.spin_us)]
             ap += ["--spin-us", str(c.spin_us)]
         env = dict(os.environ, PYTHONUNBUFFERED="1", OPENBLAS_NUM_THREADS="1")
+        all_cpus = _START_CPUS | ({cpu} if cpu is not None else set())
         if cpu is not None:
             # the ground side (this thread, and the router and capture threads it starts) keeps off
             # the lockstep core too
@@ -150,7 +152,8 @@ class Stack:
             if c.telemetry:
                 self._start_bus()
             for name, cmd in (("spider-sitl", sitl + c.sitl_args), ("spider-autopilot", ap + c.autopilot_args)):
-                self.procs[name] = subprocess.Popen(cmd, env=env, preexec_fn=_child_setup())
+                # both start on every core (their start-up runs in parallel) and pin themselves
+                self.procs[name] = subprocess.Popen(cmd, env=env, preexec_fn=_child_setup(all_cpus))
             self.wait_ready(ready_timeout_s)
         except BaseException:
             self.stop()

@@ -451,59 +451,75 @@ def run_paper(out_dir: Path, in_process: bool = True, progress: bool = True, ins
     flights_meta: dict = {}
     written: list[Path] = []
     gains: dict = {}
-    flight_wall = figure_wall = 0.0
     flown: dict = {}
+    walls = {"flights": 0.0, "figures": 0.0}
+
+    def finish_case(exp: Experiment, bar) -> None:
+        """Evaluate the case's flights (flying them here when in process), write its figures."""
+        records: dict[str, dict[str, FlightRecord]] = {}
+        for variant in exp.variants:
+            for controller in CONTROLLERS:
+                if in_process:
+                    bar.set_postfix_str(f"{exp.name}/{variant}/{controller}")
+                    t0 = time.perf_counter()
+                    rec = fly_experiment(exp, controller, variant)
+                    wall = time.perf_counter() - t0
+                    walls["flights"] += wall
+                    bar.update(1)
+                else:
+                    rec, capture_path, report, wall, ref = flown.pop((exp.name, variant, controller))
+                    captures[capture_path] = report
+                ours = evaluate(exp.metrics, rec.samples())
+                results.setdefault(exp.name, {}).setdefault(variant, {})[controller] = ours
+                if not in_process:
+                    inprocess_results.setdefault(exp.name, {}).setdefault(variant, {})[controller] = ref
+                    for k, v in ours.items():
+                        d = _rel_diff(v, ref.get(k))
+                        if d is not None and d > worst[0]:
+                            worst[:] = [d, f"{exp.name}/{variant}/{controller}/{k}", v, ref.get(k)]
+                sim_s = float(rec.t_s[-1] - rec.t_s[0] + (rec.t_s[1] - rec.t_s[0])) if rec.t_s.size > 1 else 0.0
+                flights_meta.setdefault(exp.name, {}).setdefault(variant, {})[controller] = {
+                    "wall_s": wall, "sim_s": sim_s, "real_time_factor": sim_s / wall if wall > 0 else None,
+                    "completed": bool(rec.completed), "samples": int(rec.t_s.size)}
+                records.setdefault(variant, {})[controller] = rec
+        t0 = time.perf_counter()
+        _case_figures(exp, records, out_dir, written)
+        if exp.name in ("altitude_step", "square"):
+            variant = next(iter(records))
+            if "masmc" in records[variant]:
+                rec = records[variant]["masmc"]
+                gains[exp.name] = (variant, rec.t_s, rec.k_a, tuple(exp.metrics["window_s"]))
+        walls["figures"] += time.perf_counter() - t0
+
     with tqdm(total=n_flights, desc="paper", unit="flight", file=sys.stderr, disable=not progress,
               dynamic_ncols=True) as bar:
-        if not in_process:
-            # the stack flights first, `jobs` at a time; tables and figures from their captures below
+        if in_process:
+            for exp in experiments:
+                finish_case(exp, bar)
+        else:
+            # `jobs` stack flights at a time; each case is evaluated and drawn (from its captures) as
+            # soon as its last flight is in, while the stacks fly the others
             tasks = [(exp, controller, variant) for exp in experiments for variant in exp.variants
                      for controller in CONTROLLERS]
+            left = {exp.name: len(exp.variants) * len(CONTROLLERS) for exp in experiments}
             t0 = time.perf_counter()
             for k, result in fly_experiments_stack(tasks, out_dir / "captures", jobs, instance, state_decimation):
                 exp, controller, variant = tasks[k]
-                # the in-process reference of the flight, while the stacks fly the next ones
                 reference = evaluate(exp.metrics, fly_experiment(exp, controller, variant).samples())
                 flown[(exp.name, variant, controller)] = (*result, reference)
                 bar.set_postfix_str(f"{exp.name}/{variant}/{controller}")
                 bar.update(1)
-            flight_wall = time.perf_counter() - t0
-        for exp in experiments:
-            records: dict[str, dict[str, FlightRecord]] = {}
-            for variant in exp.variants:
-                for controller in CONTROLLERS:
-                    if in_process:
-                        bar.set_postfix_str(f"{exp.name}/{variant}/{controller}")
-                        t0 = time.perf_counter()
-                        rec = fly_experiment(exp, controller, variant)
-                        wall = time.perf_counter() - t0
-                        flight_wall += wall
-                        bar.update(1)
-                    else:
-                        rec, capture_path, report, wall, ref = flown.pop((exp.name, variant, controller))
-                        captures[capture_path] = report
-                    ours = evaluate(exp.metrics, rec.samples())
-                    results.setdefault(exp.name, {}).setdefault(variant, {})[controller] = ours
-                    if not in_process:
-                        inprocess_results.setdefault(exp.name, {}).setdefault(variant, {})[controller] = ref
-                        for k, v in ours.items():
-                            d = _rel_diff(v, ref.get(k))
-                            if d is not None and d > worst[0]:
-                                worst[:] = [d, f"{exp.name}/{variant}/{controller}/{k}", v, ref.get(k)]
-                    sim_s = float(rec.t_s[-1] - rec.t_s[0] + (rec.t_s[1] - rec.t_s[0])) if rec.t_s.size > 1 else 0.0
-                    flights_meta.setdefault(exp.name, {}).setdefault(variant, {})[controller] = {
-                        "wall_s": wall, "sim_s": sim_s, "real_time_factor": sim_s / wall if wall > 0 else None,
-                        "completed": bool(rec.completed), "samples": int(rec.t_s.size)}
-                    records.setdefault(variant, {})[controller] = rec
-            t0 = time.perf_counter()
-            _case_figures(exp, records, out_dir, written)
-            if exp.name in ("altitude_step", "square"):
-                variant = next(iter(records))
-                if "masmc" in records[variant]:
-                    rec = records[variant]["masmc"]
-                    gains[exp.name] = (variant, rec.t_s, rec.k_a, tuple(exp.metrics["window_s"]))
-            figure_wall += time.perf_counter() - t0
-            del records
+                left[exp.name] -= 1
+                if left[exp.name] == 0:
+                    finish_case(exp, bar)
+            walls["flights"] = time.perf_counter() - t0
+    # in case order, whatever order the flights finished in
+    order = [exp.name for exp in experiments]
+    for d in (results, inprocess_results, flights_meta):
+        items = {name: d[name] for name in order if name in d}
+        d.clear()
+        d.update(items)
+    flight_wall, figure_wall = walls["flights"], walls["figures"]
 
     t0 = time.perf_counter()
     _fig_gains(gains, out_dir, written)

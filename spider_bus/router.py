@@ -25,7 +25,8 @@ import zenoh
 
 from .keys import default_endpoint
 
-_NO_SCOUTING = {"multicast": {"enabled": False}, "gossip": {"enabled": False}}
+# scouting is off, so its start-up delay (500 ms by default, paid by every router open) has nothing to wait for
+_NO_SCOUTING = {"multicast": {"enabled": False}, "gossip": {"enabled": False}, "delay": 0}
 
 
 class BusUnavailable(ConnectionError):
