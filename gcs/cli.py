@@ -98,17 +98,14 @@ def _add_up(sub) -> None:
 
 
 def _cmd_up(args) -> int:
-    from .launcher import Stack, StackError, ports, supervise
+    from .launcher import Stack, ports, supervise
     stack = Stack(_stack_config(args))
-    try:
-        stack.start()
-    except StackError as exc:
-        print(f"spider-gcs up: {exc}", file=sys.stderr)
-        return 1
     pt = ports(args.instance)
-    print(f"instance {args.instance} ready: system id {1 + args.instance}; ground station udp 14550, "
-          f"API udp {pt['api']}, HIL udp {pt['hil']}", flush=True)
-    return supervise(stack)
+
+    def ready():
+        print(f"instance {args.instance} ready: system id {1 + args.instance}; ground station udp 14550, "
+              f"API udp {pt['api']}, HIL udp {pt['hil']}", flush=True)
+    return supervise(stack, on_ready=ready)
 
 
 def _add_fly(sub) -> None:

@@ -6,11 +6,13 @@ short-lived listener that is closed again once the vehicle's heartbeat says it h
 (MAV_STATE_STANDBY), so the user's MAVSDK or script can bind it afterwards.
 
 In lockstep the two processes alternate, and waking a blocked process on the other core costs
-~35 us here. By default both are pinned to core (i mod ncpu) and block (square flight 36-40x real
-time), which leaves the other core to the ground side: scripts, the capture. With `spin_us` and
-no pinning, each busy-polls for the other's answer for that long on two cores (47-56x without
-telemetry), but starves any other Python process on the machine (a client in the same machine
-measured 4x), so it is for benchmarks and headless runs.
+~35 us here. By default both are pinned to core (i mod ncpu) and block: square flight 76x real time
+without telemetry, 47x with the 1 kHz capture (benchmarks/bench_stack.py). Everything else keeps
+off that core: the children's Zenoh threads, and this process's own threads from Stack.start on
+(the router, the capture, the script), so nothing preempts the lockstep. With `spin_us` and no
+pinning, each busy-polls for the other's answer for that long on two cores (85x without
+telemetry), but starves any other Python process on the machine (with a capture: 19x), so it is
+for benchmarks and headless runs.
 """
 from __future__ import annotations
 
@@ -30,9 +32,13 @@ _START_CPUS = os.sched_getaffinity(0)     # before any Stack narrows this proces
 MAV_STATE_STANDBY = 3
 
 
-def _child_setup(cpus: set[int] | None = None):
+def _child_setup(cpus: int | set[int] | None = None):
     """preexec_fn for a child: die with the launcher even if it is SIGKILLed (no orphans), and run
-    on `cpus` (a child inherits the forking thread's affinity, which the launcher may have narrowed)."""
+    on `cpus`, a core or a set of cores (a child inherits the forking thread's affinity, which the
+    launcher may have narrowed)."""
+    if isinstance(cpus, int):
+        cpus = {cpus}
+
     def setup():
         try:
             ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
@@ -229,8 +235,10 @@ class Stack:
         self.close_bus()
 
 
-def supervise(stack: Stack) -> int:
-    """Run until SIGINT/SIGTERM (exit 0) or a child dies (stop the other, exit 1 naming it)."""
+def supervise(stack: Stack, on_ready=None) -> int:
+    """Start the stack (unless it runs already), call on_ready(), then run until SIGINT/SIGTERM
+    (exit 0) or a child dies (stop the other, exit 1 naming it). The signal handlers are in place
+    before the start, so a signal at any moment stops everything cleanly."""
     stopping = False
 
     def on_signal(signum, frame):
@@ -238,6 +246,14 @@ def supervise(stack: Stack) -> int:
         stopping = True
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
+        if not stack.procs:
+            try:
+                stack.start()
+            except StackError as exc:
+                stack.log(str(exc))
+                return 1
+        if on_ready is not None and not stopping:
+            on_ready()
         while not stopping:
             try:
                 stack.check_alive()

@@ -3,11 +3,12 @@
 sitl/state at the physics rate (every `decimation`-th physics step), sitl/sensors at the frame
 rate, sitl/link once a second of sim time and on every stall.
 
-In lockstep the two processes alternate on one core and every line of Python per frame runs with
-caches the other process cooled, so a frame only keeps a copy of its numbers; they become
-spider_bus.samples Structs and JSON (one encode call per topic) every DEFER_FRAMES frames or
-DEFER_MAX_AGE_S of wall time, whichever comes first, in one hot loop. Measured on the square:
-the same encoding per frame cost ~55 us a frame, deferred ~NN us.
+In lockstep the two processes alternate on one core, and every line of Python per frame runs with
+caches the other process cooled. So a frame only keeps a copy of its numbers; every DEFER_FRAMES
+frames or DEFER_MAX_AGE_S of wall time, whichever comes first, they become spider_bus.samples
+Structs and JSON (one encode call per topic) in one hot loop. On the square with a 1 kHz capture
+this took the lockstep from 38.6x to about 42x real time; keeping Zenoh's threads off the lockstep
+core (spider_link.affinity) took it to 47-50x.
 """
 from __future__ import annotations
 

@@ -10,6 +10,10 @@ Encoding cost per message, measured by benchmarks/bench_telemetry.py (Python 3.1
 1.1 us (7.7x); a 218 B sample: 7.3 us vs 0.6 us (12x). A whole ``publish()`` of a ~200 B sample
 (dict merge + encode + Zenoh put) costs 2.2-3.2 us: 300,000-450,000 samples/s from one process.
 
+The hot topics (sitl/state, sitl/sensors, autopilot/control) go through ``publish_samples``:
+msgspec Structs (spider_bus.samples) encoded with one ``encode_lines`` call per batch, about 1.7 us
+a state sample with its Python list building, against ~5 us for a dict through ``publish``.
+
 Zenoh keeps no history: a sample put before a subscriber (e.g. a capture) is known to the router
 is not delivered to it, so start captures first. (``Publisher.matching_status`` is no help here:
 in client mode it is True even with no subscriber anywhere.)
