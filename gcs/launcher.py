@@ -49,6 +49,10 @@ def _child_setup(cpus: int | set[int] | None = None):
                 os.sched_setaffinity(0, cpus)
             except OSError:
                 pass
+        try:      # the normal policy, whatever the launcher runs as (gcs.stack_runner's workers: batch)
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        except (OSError, AttributeError):
+            pass
     return setup
 
 

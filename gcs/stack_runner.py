@@ -8,6 +8,7 @@ it), everything captured from Zenoh to MCAP, and the record rebuilt from that ca
 from __future__ import annotations
 
 import multiprocessing
+import os
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
@@ -52,7 +53,9 @@ def fly_experiment_stack(exp: Experiment, controller: str, variant: str, instanc
             if exp.perturbation != Perturbation():
                 p = exp.perturbation
                 world.append((USER_2, (p.mass, p.inertia, p.thrust, p.torque)))
-            fly_mission(client, exp.mission, world_commands=world, timeout_s=timeout_s)
+            # the record comes from the capture, so the MAVLink position streams stay at their
+            # default 50 Hz (fly's own indexes want 200 Hz; here they would only cost the client)
+            fly_mission(client, exp.mission, world_commands=world, timeout_s=timeout_s, stream_interval_us=20_000)
         finally:
             client.close()
     finally:
@@ -74,6 +77,13 @@ _worker_instance: int | None = None
 def _worker_init(instances) -> None:
     global _worker_instance
     _worker_instance = instances.get(timeout=30)
+    # The ground side (capture, client) runs as SCHED_BATCH: its wake-ups do not preempt the other
+    # stack's lockstep pair on the core it shares with it (a preempted pair stalls both processes).
+    # Its threads inherit the policy; the stack's children set theirs back (launcher._child_setup).
+    try:
+        os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))
+    except (OSError, AttributeError):
+        pass
 
 
 def _fly_task(exp_path: str, controller: str, variant: str, log_dir: str, state_decimation: int):

@@ -16,10 +16,12 @@ import io
 import json
 import os
 import struct
+import zlib
 from dataclasses import dataclass, field
 from typing import Iterator
 
 import msgspec
+import zstandard
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
 from mcap.opcode import Opcode
@@ -76,8 +78,51 @@ def _parse(opcode: int, body: bytes):
     return None if reader is None else reader.read(stream)   # indexes etc. are not needed
 
 
-def _scan(f, state: ScanState) -> Iterator[Schema | Channel | Message | Metadata]:
-    """Yield the data records of an MCAP stream in file order; stop cleanly at a truncation."""
+_RECORD_HEAD = struct.Struct("<BQ")
+_MESSAGE_HEAD = struct.Struct("<HIQQ")       # channel_id, sequence, log_time, publish_time
+
+
+def _chunk_records(chunk: Chunk, state: ScanState, keep=None) -> list:
+    """The records of a chunk (CRC checked), like mcap's breakup_chunk, but a message whose channel
+    id `keep(id)` refuses is skipped without being read into an object (a report wants 1 topic of 5)."""
+    if chunk.compression == "zstd":
+        data = zstandard.decompress(chunk.data, chunk.uncompressed_size)
+    elif chunk.compression == "":
+        data = chunk.data
+    else:
+        return breakup_chunk(chunk, validate_crc=True)       # lz4: the library's way
+    if chunk.uncompressed_crc != 0 and zlib.crc32(data) != chunk.uncompressed_crc:
+        raise ValueError(f"chunk CRC mismatch (expected {chunk.uncompressed_crc})")
+    out = []
+    pos, n = 0, len(data)
+    while pos < n:
+        if n - pos < 9:
+            raise ValueError("chunk ends inside a record header")
+        opcode, length = _RECORD_HEAD.unpack_from(data, pos)
+        pos += 9
+        end = pos + length
+        if end > n:
+            raise ValueError("chunk record runs past the chunk")
+        if opcode == Opcode.MESSAGE:
+            if length < 22:
+                raise ValueError("message record too short")
+            channel_id, sequence, log_time, publish_time = _MESSAGE_HEAD.unpack_from(data, pos)
+            if keep is None or keep(channel_id):
+                out.append(Message(channel_id=channel_id, sequence=sequence, log_time=log_time,
+                                   publish_time=publish_time, data=data[pos + 22:end]))
+        elif opcode in (Opcode.CHANNEL, Opcode.SCHEMA):
+            rec = _parse(opcode, data[pos:end])
+            if opcode == Opcode.CHANNEL:
+                state.channels[rec.id] = rec       # keep() may ask about it before this chunk is over
+            out.append(rec)
+        pos = end
+    return out
+
+
+def _scan(f, state: ScanState, keep=None) -> Iterator[Schema | Channel | Message | Metadata]:
+    """Yield the data records of an MCAP stream in file order; stop cleanly at a truncation.
+
+    keep(channel_id): messages of other channels are skipped unread."""
     f.seek(0, os.SEEK_END)
     state.size = f.tell()
     f.seek(0)
@@ -103,7 +148,7 @@ def _scan(f, state: ScanState) -> Iterator[Schema | Channel | Message | Metadata
         body = f.read(length)
         try:
             record = _parse(opcode, body)
-            inner = breakup_chunk(record, validate_crc=True) if isinstance(record, Chunk) else None
+            inner = _chunk_records(record, state, keep) if isinstance(record, Chunk) else None
         except Exception as exc:           # corrupt record despite its full length
             state.error = f"unreadable record (opcode 0x{opcode:02x}) at offset {pos}: {exc!r}"
             state.truncated_at = pos
@@ -142,16 +187,26 @@ def _scan(f, state: ScanState) -> Iterator[Schema | Channel | Message | Metadata
             yield rec
 
 
-def iter_raw(path, *, allow_truncated: bool = False,
-             state: ScanState | None = None) -> Iterator[tuple[Channel, Schema | None, Message]]:
+def iter_raw(path, *, allow_truncated: bool = False, state: ScanState | None = None,
+             topic_filter=None) -> Iterator[tuple[Channel, Schema | None, Message]]:
     """``(channel, schema or None, message)`` for every readable message, in file order.
 
     A file that stops before its footer raises TruncatedLogError after its last readable
     message, unless ``allow_truncated``.
     """
     state = ScanState() if state is None else state
+    keep = None
+    if topic_filter is not None:
+        kept: dict[int, bool] = {}
+
+        def keep(channel_id: int) -> bool:
+            k = kept.get(channel_id)
+            if k is None:
+                channel = state.channels.get(channel_id)
+                k = kept[channel_id] = channel is not None and bool(topic_filter(channel.topic))
+            return k
     with open(path, "rb") as f:
-        for rec in _scan(f, state):
+        for rec in _scan(f, state, keep):
             if isinstance(rec, Message):
                 channel = state.channels.get(rec.channel_id)
                 if channel is None:
@@ -168,15 +223,9 @@ def read_messages(path, *, allow_truncated: bool = False,
     kinds: only topics ending in one of these ``<source>/<topic>`` (e.g. ``autopilot/control``);
     the others are not decoded at all."""
     schema_cache: dict[int, dict | None] = {}
-    wanted: dict[str, bool] = {}
     decode = msgspec.json.Decoder().decode
-    for channel, schema, message in iter_raw(path, allow_truncated=allow_truncated):
-        if kinds is not None:
-            keep = wanted.get(channel.topic)
-            if keep is None:
-                keep = wanted[channel.topic] = "/".join(channel.topic.split("/")[-2:]) in kinds
-            if not keep:
-                continue
+    topic_filter = None if kinds is None else (lambda topic: "/".join(topic.split("/")[-2:]) in kinds)
+    for channel, schema, message in iter_raw(path, allow_truncated=allow_truncated, topic_filter=topic_filter):
         sid = channel.schema_id
         if sid not in schema_cache:
             schema_cache[sid] = (json.loads(schema.data)

@@ -10,11 +10,14 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import msgspec
 import numpy as np
+
+from spider_bus import samples
 
 from ..experiments import Experiment, evaluate, mission_indexes
 from ..inprocess import FlightRecord
-from .logfile import read_messages
+from .logfile import iter_raw
 
 AXES = ("X", "Y", "Z", "ROLL", "PITCH", "YAW")
 
@@ -22,28 +25,44 @@ AXES = ("X", "Y", "Z", "ROLL", "PITCH", "YAW")
 _RECORD_KINDS = frozenset(("autopilot/control", "sitl/state"))
 
 
+class _Truth(msgspec.Struct):
+    """The fields of a sitl/state sample a record uses (msgspec skips the others unread)."""
+    t_us: int
+    vel_ned_m_s: list
+    rates_rad_s: list
+
+
+_DECODERS = {"autopilot/control": msgspec.json.Decoder(samples.Control).decode,
+             "sitl/state": msgspec.json.Decoder(_Truth).decode}
+
+
 def record_from_capture(path, instance: int | None = None, allow_truncated: bool = False) -> FlightRecord:
     """The flight in a capture as a FlightRecord (positions and angles as the autopilot measured them)."""
     control, state_by_t = [], {}
     seen: set[str] = set()
-    for topic, _schema, _log_time, msg in read_messages(path, allow_truncated=allow_truncated, kinds=_RECORD_KINDS):
-        parts = topic.split("/")
+    topic_filter = (lambda topic: "/".join(topic.split("/")[-2:]) in _RECORD_KINDS)
+    for channel, _schema, message in iter_raw(path, allow_truncated=allow_truncated, topic_filter=topic_filter):
+        parts = channel.topic.split("/")
         if len(parts) != 4 or (instance is not None and parts[1] != str(instance)):
             continue
         seen.add(parts[1])
         if len(seen) > 1:
             raise ValueError(f"{path}: holds vehicles {sorted(seen)}; choose one with --instance")
         kind = f"{parts[2]}/{parts[3]}"
+        try:
+            msg = _DECODERS[kind](message.data)
+        except msgspec.DecodeError as exc:       # schemas are closed: a sample that does not fit is an error
+            raise ValueError(f"{path}: bad {kind} sample: {exc}") from None
         if kind == "autopilot/control":
             control.append(msg)
-        elif kind == "sitl/state":
-            state_by_t[msg["t_us"]] = msg
+        else:
+            state_by_t[msg.t_us] = msg
     if not control:
         raise ValueError(f"{path}: no autopilot/control samples")
-    t0_us = next((c["t_us"] for c in control if c["mode"] == "MISSION"), None)
+    t0_us = next((c.t_us for c in control if c.mode == "MISSION"), None)
     if t0_us is None:
         raise ValueError(f"{path}: the vehicle never flew in MISSION mode")
-    control = [c for c in control if c["t_us"] >= t0_us]
+    control = [c for c in control if c.t_us >= t0_us]
     n = len(control)
     t = np.empty(n)
     state = np.zeros((n, 12))
@@ -55,30 +74,31 @@ def record_from_capture(path, instance: int | None = None, allow_truncated: bool
     s = np.full((n, 6), np.nan)
     seq = np.empty(n, dtype=np.int32)
     for i, c in enumerate(control):
-        loops = c["loops"]
-        t[i] = (c["t_us"] - t0_us) * 1e-6
-        state[i, 0] = loops["X"]["meas"]
-        state[i, 1] = loops["Y"]["meas"]
-        state[i, 2] = -loops["Z"]["meas"]
-        state[i, 6] = loops["ROLL"]["meas"]
-        state[i, 7] = loops["PITCH"]["meas"]
-        state[i, 8] = loops["YAW"]["meas"]
-        truth = state_by_t.get(c["t_us"])
+        lp = c.loops
+        loops = (lp.X, lp.Y, lp.Z, lp.ROLL, lp.PITCH, lp.YAW)
+        t[i] = (c.t_us - t0_us) * 1e-6
+        state[i, 0] = lp.X.meas
+        state[i, 1] = lp.Y.meas
+        state[i, 2] = -lp.Z.meas
+        state[i, 6] = lp.ROLL.meas
+        state[i, 7] = lp.PITCH.meas
+        state[i, 8] = lp.YAW.meas
+        truth = state_by_t.get(c.t_us)
         if truth is not None:
-            state[i, 3:6] = truth["vel_ned_m_s"]
-            state[i, 9:12] = truth["rates_rad_s"]
-        r = c["reference"]
-        ref[i] = (r["north_m"], r["east_m"], r["alt_m"], r["yaw_rad"])
-        u[i] = c["u"]
-        cmd[i] = c["motor_cmd"]
-        att[i] = (loops["ROLL"]["ref"], loops["PITCH"]["ref"])
-        for j, axis in enumerate(AXES):
-            if loops[axis]["k_a"] is not None:
-                k_a[i, j] = loops[axis]["k_a"]
-            if loops[axis]["s"] is not None:
-                s[i, j] = loops[axis]["s"]
-        seq[i] = c["mission_seq"]
-    completed = control[-1]["mode"] in ("DISARMED", "ARMED")
+            state[i, 3:6] = truth.vel_ned_m_s
+            state[i, 9:12] = truth.rates_rad_s
+        r = c.reference
+        ref[i] = (r.north_m, r.east_m, r.alt_m, r.yaw_rad)
+        u[i] = c.u
+        cmd[i] = c.motor_cmd
+        att[i] = (lp.ROLL.ref, lp.PITCH.ref)
+        for j, loop in enumerate(loops):
+            if loop.k_a is not None:
+                k_a[i, j] = loop.k_a
+            if loop.s is not None:
+                s[i, j] = loop.s
+        seq[i] = c.mission_seq
+    completed = control[-1].mode in ("DISARMED", "ARMED")
     return FlightRecord(t, state, ref, u, cmd, att, k_a, s, seq, completed)
 
 
