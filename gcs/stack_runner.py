@@ -94,6 +94,20 @@ def _fly_task(exp_path: str, controller: str, variant: str, log_dir: str, state_
     return rec, str(path), report, time.perf_counter() - t0
 
 
+def _instances_on_distinct_cores(first: int, jobs: int) -> list[int]:
+    """`jobs` free instances from `first` on, on different cores (core = instance mod ncpu) while
+    there are cores left: two stacks pinned to one core would share it."""
+    ncpu = os.cpu_count() or 1
+    chosen: list[int] = []
+    i = first
+    while len(chosen) < jobs:
+        i = free_instance(i)
+        if i % ncpu not in {c % ncpu for c in chosen} or len(chosen) >= ncpu:
+            chosen.append(i)
+        i += 1
+    return chosen
+
+
 def fly_experiments_stack(tasks: list[tuple[Experiment, str, str]], log_dir: Path, jobs: int, first_instance: int,
                           state_decimation: int = 1):
     """Fly (experiment, controller, variant) tasks through `jobs` stacks at once; yields
@@ -110,11 +124,8 @@ def fly_experiments_stack(tasks: list[tuple[Experiment, str, str]], log_dir: Pat
         return
     ctx = multiprocessing.get_context("spawn")
     instances = ctx.Queue()
-    i = first_instance
-    for _ in range(jobs):
-        i = free_instance(i)
+    for i in _instances_on_distinct_cores(first_instance, jobs):
         instances.put(i)
-        i += 1
     with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=_worker_init,
                              initargs=(instances,)) as pool:
         futures = {pool.submit(_fly_task, str(tasks[k][0].path), tasks[k][1], tasks[k][2], str(log_dir),
