@@ -133,11 +133,14 @@ def main(argv=None) -> int:
         sel.register(s, selectors.EVENT_READ, "gcs")
     log(f"system {1 + args.instance}, controller {args.controller}, HIL -> udp {hil.sim_addr[0]}:{hil.sim_addr[1]}")
     spin_s = args.spin_us * 1e-6
+
+    def next_frames():
+        return hil.spin(spin_s) if spin_s > 0 else hil.receive_flowing(FLOW_TIMEOUT_S)
     last_gcs_poll = 0.0
     while running:
         # While frames flow, wait on the HIL socket alone (one system call a frame, or a busy-poll) and
         # look at the ground links every GCS_POLL_INTERVAL_S; when they stop, fall back to the selector.
-        frames = hil.spin(spin_s) if spin_s > 0 else hil.receive_flowing(FLOW_TIMEOUT_S)
+        frames = next_frames()
         while frames:
             _fly_frames(frames, stack, gcs, hil, tel)     # a frame received is always answered
             if not running:
@@ -146,7 +149,7 @@ def main(argv=None) -> int:
             if now - last_gcs_poll >= GCS_POLL_INTERVAL_S:
                 last_gcs_poll = now
                 gcs.poll()               # commands that arrived act from the next frame on
-            frames = hil.spin(spin_s) if spin_s > 0 else hil.receive_flowing(FLOW_TIMEOUT_S)
+            frames = next_frames()
         if not running:
             break
         ready = sel.select(timeout=0.1)

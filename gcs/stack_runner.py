@@ -86,12 +86,20 @@ def _worker_init(instances) -> None:
         pass
 
 
-def _fly_task(exp_path: str, controller: str, variant: str, log_dir: str, state_decimation: int):
-    from .experiments import load_experiment
+def _timed_flight(exp: Experiment, controller: str, variant: str, instance: int, log_dir: Path,
+                  state_decimation: int) -> tuple[FlightRecord, str, dict, float]:
+    """fly_experiment_stack, and its wall time [s]."""
     t0 = time.perf_counter()
-    rec, path, report = fly_experiment_stack(load_experiment(exp_path), controller, variant, _worker_instance,
-                                             Path(log_dir), state_decimation=state_decimation)
+    rec, path, report = fly_experiment_stack(exp, controller, variant, instance, log_dir,
+                                             state_decimation=state_decimation)
     return rec, str(path), report, time.perf_counter() - t0
+
+
+def _fly_task(exp_path: str, controller: str, variant: str, log_dir: str, state_decimation: int):
+    """One flight in a worker process (arguments that pickle small: the experiment by its file)."""
+    from .experiments import load_experiment
+    return _timed_flight(load_experiment(exp_path), controller, variant, _worker_instance, Path(log_dir),
+                         state_decimation)
 
 
 def _instances_on_distinct_cores(first: int, jobs: int) -> list[int]:
@@ -117,10 +125,7 @@ def fly_experiments_stack(tasks: list[tuple[Experiment, str, str]], log_dir: Pat
     if jobs <= 1:
         for k in order:
             exp, controller, variant = tasks[k]
-            t0 = time.perf_counter()
-            rec, path, report = fly_experiment_stack(exp, controller, variant, first_instance, log_dir,
-                                                     state_decimation=state_decimation)
-            yield k, (rec, str(path), report, time.perf_counter() - t0)
+            yield k, _timed_flight(exp, controller, variant, first_instance, log_dir, state_decimation)
         return
     ctx = multiprocessing.get_context("spawn")
     instances = ctx.Queue()

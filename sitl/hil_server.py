@@ -37,7 +37,6 @@ from .vehicle_params import Perturbation
 
 MAV_CMD_USER_1 = 31010
 MAV_CMD_USER_2 = 31011
-MOTOR_CMD_FULL = 500.0              # HIL control 1.0 = motor command 500
 LOCKSTEP_POLL_S = 0.05              # how often a lockstep wait looks up (stall reports, signals)
 
 
@@ -113,10 +112,7 @@ class HilServer:
             return False              # ICMP port unreachable from a peer that went away
         t_us = hil_codec.unpack_actuator_frame(self._in, n, self._scratch, self._controls)
         if t_us >= 0:                 # the lockstep answer, read by the compiled codec
-            if self.peer != addr:
-                self._new_peer(addr)
-            self.motor_cmd = self._controls * MOTOR_CMD_FULL
-            self._got_actuators_for = t_us
+            self._apply_actuators(self._controls, t_us, addr)
         else:
             self._handle(bytes(self._in[:n]), addr)
         return True
@@ -162,9 +158,14 @@ class HilServer:
         if not (0.0 <= c[0] <= 1.0 and 0.0 <= c[1] <= 1.0 and 0.0 <= c[2] <= 1.0 and 0.0 <= c[3] <= 1.0):
             self._bad(f"HIL_ACTUATOR_CONTROLS out of [0, 1] or NaN: {list(c[:4])} (ignored)")
             return                     # (NaN fails every comparison)
-        self.peer = addr
-        self.motor_cmd = np.array(c[:4]) * MOTOR_CMD_FULL
-        self._got_actuators_for = int(msg.time_usec)
+        self._apply_actuators(c, int(msg.time_usec), addr)
+
+    def _apply_actuators(self, controls, t_us: int, addr) -> None:
+        """The answer for t_us: motor commands from controls[0..3] (checked in [0, 1]); its sender is the peer."""
+        if self.peer != addr:
+            self._new_peer(addr)
+        self.motor_cmd = np.multiply(controls[:4], hil_codec.MOTOR_CMD_FULL_SCALE)
+        self._got_actuators_for = t_us
 
     def _on_command(self, msg, addr) -> None:
         self.stats.commands += 1

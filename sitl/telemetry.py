@@ -48,7 +48,9 @@ class SitlTelemetry:
             self._perturbation = samples.Perturbation(p.mass, p.inertia, p.thrust, p.torque)
         return self._perturbation
 
-    def _state(self, t_us: int, s: list, pert, force) -> samples.State:
+    @staticmethod
+    def _state(t_us: int, s: list, pert, force) -> samples.State:
+        """A sitl/state sample from a rigid_body state row (as a list); seq is set by the publisher."""
         return samples.State(t_us, 0, s[0:3], s[3:6], s[6:9], s[9:12], s[12:16], force, pert)
 
     def initial(self, v: Vehicle) -> None:
@@ -85,11 +87,11 @@ class SitlTelemetry:
 
     def flush(self) -> None:
         """Publish what the frames since the last flush kept, in order."""
-        State = samples.State
+        state = self._state
         out = []
         for t_us, step_us, rows, force, pert in self._states:
             for r in rows.tolist():
-                out.append(State(t_us, 0, r[0:3], r[3:6], r[6:9], r[9:12], r[12:16], force, pert))
+                out.append(state(t_us, r, pert, force))
                 t_us += step_us
         if out:
             self.pub.publish_samples("state", out)

@@ -21,8 +21,6 @@ from ..estimator import GroundTruthEstimator
 _ODOMETRY = mavlink.MAVLINK_MSG_ID_ODOMETRY
 _DISTANCE = mavlink.MAVLINK_MSG_ID_DISTANCE_SENSOR
 
-MOTOR_CMD_FULL = 500.0
-
 
 class HilClient:
     def __init__(self, sim_port: int, sysid: int, host: str = "127.0.0.1", log=print):
@@ -140,7 +138,8 @@ class HilClient:
 
     def send_actuators(self, t_us: int, motor_cmd: np.ndarray) -> None:
         n = hil_codec.pack_actuator_frame(self._out, self._scratch, self.seq, self.sysid,
-                                          mavlink.MAV_COMP_ID_AUTOPILOT1, t_us, motor_cmd, MOTOR_CMD_FULL)
+                                          mavlink.MAV_COMP_ID_AUTOPILOT1, t_us, motor_cmd,
+                                          hil_codec.MOTOR_CMD_FULL_SCALE)
         self.seq = (self.seq + 1) & 0xFF
         self._sendto(self._out_view[:n])
 

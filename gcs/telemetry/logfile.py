@@ -191,6 +191,8 @@ def iter_raw(path, *, allow_truncated: bool = False, state: ScanState | None = N
              topic_filter=None) -> Iterator[tuple[Channel, Schema | None, Message]]:
     """``(channel, schema or None, message)`` for every readable message, in file order.
 
+    topic_filter(topic) -> bool: only messages of the channels it accepts (the others are skipped unread).
+
     A file that stops before its footer raises TruncatedLogError after its last readable
     message, unless ``allow_truncated``.
     """
@@ -216,16 +218,11 @@ def iter_raw(path, *, allow_truncated: bool = False, state: ScanState | None = N
         raise TruncatedLogError(f"{path}: {state.error}; gcs.telemetry.logfile.recover() salvages it")
 
 
-def read_messages(path, *, allow_truncated: bool = False,
-                  kinds: frozenset[str] | None = None) -> Iterator[tuple[str, dict | None, int, dict]]:
-    """``(topic, schema_dict, log_time_ns, payload_dict)`` in file order (see iter_raw).
-
-    kinds: only topics ending in one of these ``<source>/<topic>`` (e.g. ``autopilot/control``);
-    the others are not decoded at all."""
+def read_messages(path, *, allow_truncated: bool = False) -> Iterator[tuple[str, dict | None, int, dict]]:
+    """``(topic, schema_dict, log_time_ns, payload_dict)`` in file order (see iter_raw)."""
     schema_cache: dict[int, dict | None] = {}
     decode = msgspec.json.Decoder().decode
-    topic_filter = None if kinds is None else (lambda topic: "/".join(topic.split("/")[-2:]) in kinds)
-    for channel, schema, message in iter_raw(path, allow_truncated=allow_truncated, topic_filter=topic_filter):
+    for channel, schema, message in iter_raw(path, allow_truncated=allow_truncated):
         sid = channel.schema_id
         if sid not in schema_cache:
             schema_cache[sid] = (json.loads(schema.data)
