@@ -108,8 +108,9 @@ def main(argv=None) -> int:
     if args.zenoh_connect:
         if args.cpu is not None:
             keep_helpers_off(args.cpu)      # Zenoh's threads must not preempt the lockstep on its core
-        from spider_bus.router import BusUnavailable
+        from spider_bus.router import BusUnavailable, log_zenoh_warnings
         from .telemetry import AutopilotTelemetry
+        log_zenoh_warnings(stdout_to_stderr=True)
         try:
             tel = AutopilotTelemetry(args.instance, args.zenoh_connect)
         except BusUnavailable as exc:

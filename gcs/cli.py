@@ -204,6 +204,11 @@ def _print_completeness(path, report: dict) -> None:
     for key, t in topics.items():
         print(f"  {key:<34} {t['samples']:>8} samples  sim {t['first_t_us'] / 1e6:8.3f}..{t['last_t_us'] / 1e6:8.3f} s"
               f"  gaps {t['gaps'] + t['missing_at_start']}")
+        if t["missing_at_start"]:
+            print(f"    seq 0..{t['missing_at_start'] - 1} missing at the start")
+        for g in t.get("gap_ranges", ()):
+            print(f"    seq {g['first_seq']}..{g['last_seq']} missing, between sim {g['after_t_us'] / 1e6:.3f} "
+                  f"and {g['before_t_us'] / 1e6:.3f} s")
 
 
 def _with_client(args, action) -> int:

@@ -10,6 +10,7 @@ os.environ.setdefault("MAVLINK20", "1")       # before pymavlink: MAVLink 2 fram
 
 import math  # noqa: E402
 import select  # noqa: E402
+import socket  # noqa: E402
 import struct  # noqa: E402
 import time  # noqa: E402
 
@@ -21,6 +22,11 @@ from spider_link.fastlink import STREAM_MESSAGES, FastLink, decode_in_order  # n
 mavlink = mavutil.mavlink
 GCS_SYSID = 255
 GCS_COMPID = mavlink.MAV_COMP_ID_MISSIONPLANNER
+# In lockstep the vehicle streams at sim-time rates, ~100x real time on the ground: a script that
+# stops reading for a moment (waiting on another tool, say) fills Linux's default 208 KiB UDP
+# buffer in about 0.1 s, and every datagram after that, a one-off PARAM_VALUE or COMMAND_ACK
+# included, is dropped. Ask for 4 MiB (the kernel caps it at net.core.rmem_max).
+RECV_BUFFER_BYTES = 4 << 20
 
 
 class LinkError(RuntimeError):
@@ -58,6 +64,9 @@ class VehicleClient:
         self.url = url
         self.conn = mavutil.mavlink_connection(url, source_system=GCS_SYSID, source_component=GCS_COMPID,
                                                dialect="common")
+        port = getattr(self.conn, "port", None)
+        if isinstance(port, socket.socket) and port.type == socket.SOCK_DGRAM:
+            port.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECV_BUFFER_BYTES)
         # MAVLink .tlog as MAVProxy and QGroundControl write it: each frame, received or sent,
         # preceded by its wall-clock time in microseconds (big-endian uint64).
         self.tlog = open(tlog, "wb") if tlog else None

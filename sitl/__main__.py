@@ -90,8 +90,9 @@ def main(argv=None) -> int:
     if args.zenoh_connect:
         if args.cpu is not None:
             keep_helpers_off(args.cpu)      # Zenoh's threads must not preempt the lockstep on its core
-        from spider_bus.router import BusUnavailable
+        from spider_bus.router import BusUnavailable, log_zenoh_warnings
         from .telemetry import SitlTelemetry
+        log_zenoh_warnings(stdout_to_stderr=True)
         try:
             server.telemetry = SitlTelemetry(args.instance, args.zenoh_connect, args.state_decimation)
         except (BusUnavailable, ValueError) as exc:

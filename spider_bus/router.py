@@ -17,6 +17,7 @@ and a capture in the router's process. Subscribe on the router's own session ins
 from __future__ import annotations
 
 import json
+import os
 import signal
 import sys
 import threading
@@ -27,6 +28,21 @@ from .keys import default_endpoint
 
 # scouting is off, so its start-up delay (500 ms by default, paid by every router open) has nothing to wait for
 _NO_SCOUTING = {"multicast": {"enabled": False}, "gossip": {"enabled": False}, "delay": 0}
+
+
+def log_zenoh_warnings(*, stdout_to_stderr: bool) -> None:
+    """Let Zenoh's own warnings and errors out (level ``warn``, or ``RUST_LOG``), uncoloured.
+
+    Without this Zenoh is silent, even when it closes a transport on a peer that stopped reading
+    ("Unable to push non droppable network message ... Closing transport!") and samples are lost.
+    Zenoh writes its log to stdout only: with ``stdout_to_stderr`` fd 1 is first pointed at stderr,
+    for processes whose stdout carries nothing else (spider-sitl, spider-autopilot).
+    """
+    os.environ.setdefault("NO_COLOR", "1")
+    if stdout_to_stderr:
+        sys.stdout.flush()
+        os.dup2(2, 1)
+    zenoh.init_log_from_env_or("warn")
 
 
 class BusUnavailable(ConnectionError):
@@ -118,6 +134,7 @@ def main(argv=None) -> int:
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
+    log_zenoh_warnings(stdout_to_stderr=False)        # a router's stdout is its log
     session = start_router(endpoint)
     print(f"zenoh router listening on {endpoint}", flush=True)
     try:

@@ -13,7 +13,9 @@ survives a killed process; only a machine crash needs fsync, which this does not
 
 Completeness: per key, samples, first/last sim time, first/last seq, and the seq numbers that
 never arrived (``gaps``: holes between received samples; ``missing_at_start``: the first seq
-received, when it is not 0, i.e. samples published before the capture subscribed).
+received, when it is not 0, i.e. samples published before the capture subscribed). The first
+MAX_GAP_RANGES holes are listed (``gap_ranges``: first and last missing seq, and the sim times of
+the samples either side), so a loss can be placed in the flight.
 ``finish()`` stores that report in the file's metadata record ``completeness``.
 """
 from __future__ import annotations
@@ -34,6 +36,7 @@ from spider_bus import default_endpoint, local_router, open_session
 from spider_bus.schemas import schema_for_key
 
 REPORT_FORMAT = "spider.completeness/1"
+MAX_GAP_RANGES = 16
 LIBRARY = "spider-gcs telemetry capture"
 
 
@@ -59,7 +62,7 @@ class CompletenessTracker:
             e = self.topics[key] = {
                 "samples": 0, "first_t_us": None, "last_t_us": None, "first_seq": None,
                 "last_seq": None, "gaps": 0, "gap_events": 0, "missing_at_start": 0,
-                "out_of_order": 0, "restarts": 0, "unstamped": 0, "malformed": 0,
+                "out_of_order": 0, "restarts": 0, "unstamped": 0, "malformed": 0, "gap_ranges": [],
             }
         return e
 
@@ -73,6 +76,9 @@ class CompletenessTracker:
         elif seq > last + 1:
             e["gaps"] += seq - last - 1
             e["gap_events"] += 1
+            if len(e["gap_ranges"]) < MAX_GAP_RANGES:
+                e["gap_ranges"].append({"first_seq": last + 1, "last_seq": seq - 1,
+                                        "after_t_us": e["last_t_us"], "before_t_us": t_us})
         elif seq == 0:
             e["restarts"] += 1          # the publisher started again from 0
         else:
@@ -89,7 +95,7 @@ class CompletenessTracker:
         self._entry(key)["malformed"] += 1
 
     def report(self, **extra) -> dict:
-        topics = {k: dict(v) for k, v in sorted(self.topics.items())}
+        topics = {k: dict(v, gap_ranges=list(v["gap_ranges"])) for k, v in sorted(self.topics.items())}
         lost = sum(v["gaps"] + v["missing_at_start"] for v in topics.values())
         bad = sum(v["out_of_order"] + v["malformed"] + v["unstamped"] for v in topics.values())
         return {

@@ -207,16 +207,36 @@ def test_parameter_set_by_mavproxy_is_seen_by_an_api_client(instance, make_stack
     make_stack(instance, pin_cpu=True, autopilot_args=["--gcs-remote", str(port)], **quiet())
     api = quiet_api(VehicleClient(f"udpin:127.0.0.1:{ports(instance)['api']}", timeout_s=10.0))
     mp = MavProxy(f"udpin:127.0.0.1:{port}", tmp_path)
+    # The API client reads all the time, as a real one does: a socket left unread while MAVProxy
+    # downloads the parameters fills up (the vehicle streams at sim-time rates, ~100x on the ground)
+    # and the kernel drops the one broadcast PARAM_VALUE (seen in CI).
+    broadcast: list = []
+    stop_reading = threading.Event()
+
+    def read_api():
+        while not stop_reading.is_set():
+            m = api.pump(0.05)
+            if m is not None and m.get_type() == "PARAM_VALUE" and m.param_id == "MIS_ACC_RAD":
+                broadcast.append(m)
+
+    reader = threading.Thread(target=read_api, name="api-reader", daemon=True)
+    reader.start()
     try:
         mp.expect(f"Received {len(PARAM_SPECS)} parameters", 30.0)
         mp.send("param set MIS_ACC_RAD 0.25")
-        got = api.wait_for(lambda m: m.get_type() == "PARAM_VALUE" and m.param_id == "MIS_ACC_RAD", 10.0,
-                           "the broadcast PARAM_VALUE")
-        assert got.param_value == pytest.approx(0.25)
+        deadline = time.monotonic() + 10.0
+        while not broadcast and time.monotonic() < deadline:
+            time.sleep(0.02)
+        stop_reading.set()
+        reader.join(2.0)
+        assert broadcast, "the broadcast PARAM_VALUE of MAVProxy's set did not reach the API link within 10 s"
+        assert broadcast[-1].param_value == pytest.approx(0.25)
         api.param_set("MIS_LAND_SPD", 0.4)
         time.sleep(0.3)
         mp.send("param show MIS_LAND_SPD")
         assert param_shown(mp.expect("MIS_LAND_SPD"), "MIS_LAND_SPD") == pytest.approx(0.4)
     finally:
+        stop_reading.set()
+        reader.join(2.0)
         mp.close()
         api.close()

@@ -279,6 +279,10 @@ def test_completeness_tracker_counts_what_is_missing():
     tr.add("late", 6, 6)
     rep = tr.report()
     assert rep["topics"]["k"]["gaps"] == 3 and rep["topics"]["k"]["gap_events"] == 2
+    assert rep["topics"]["k"]["gap_ranges"] == [
+        {"first_seq": 2, "last_seq": 2, "after_t_us": 10, "before_t_us": 30},
+        {"first_seq": 5, "last_seq": 6, "after_t_us": 40, "before_t_us": 70}]
+    assert rep["topics"]["late"]["gap_ranges"] == []
     assert rep["topics"]["late"]["missing_at_start"] == 5
     assert rep["topics"]["late"]["out_of_order"] == 1
     assert rep["lost"] == 8 and not rep["complete"]
