@@ -236,6 +236,22 @@ def test_unreachable_router_fails_fast_and_clearly():
     assert time.monotonic() - t < 3.5
 
 
+@pytest.mark.parametrize("program", ["spider-sitl", "spider-autopilot"])
+def test_zenoh_warnings_of_the_stack_processes_go_to_stderr(program, instance):
+    """Zenoh's own log (here: it cannot reach the router) is on stderr, uncoloured; stdout stays empty."""
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    exe = os.path.join(os.path.dirname(sys.executable), program)
+    res = subprocess.run([exe, "--instance", str(instance), "--zenoh-connect", ep],
+                         capture_output=True, text=True, timeout=30,
+                         env={k: v for k, v in os.environ.items() if k not in ("RUST_LOG", "NO_COLOR")})
+    assert res.returncode == 2, (res.returncode, res.stdout, res.stderr)
+    assert res.stdout == "", res.stdout
+    assert f"{program}: telemetry:" in res.stderr, res.stderr
+    warn = [line for line in res.stderr.splitlines() if " WARN " in line and "zenoh" in line]
+    assert warn and "Unable to connect" in warn[0], res.stderr
+    assert "\x1b[" not in res.stderr, "coloured log"
+
+
 def test_router_port_taken_is_a_clear_error(endpoint):
     with pytest.raises(BusUnavailable, match="listening"):
         start_router(endpoint)
