@@ -24,9 +24,10 @@ one payload of JSON Lines (each sample's JSON object, newline-separated; JSON fr
 contains a raw newline) when 16 kB are queued or the oldest is 5 ms (wall) old. Subscribers split
 on newlines; a single-sample payload is plain JSON. ``flush()`` sends what is queued.
 
-Closing: call ``close()`` (or use ``with``) before the process exits. It undeclares the publishers
-and closes the session, which hands everything already put to the router; samples still queued
-in a session that is simply dropped at interpreter exit are not guaranteed to leave. An atexit
+Closing: call ``close()`` (or use ``with``) before the process exits. It sends what is queued,
+waits until the router has read it (``router.drain_to_router``: Zenoh's own close drops what is
+still in its transmit queue), undeclares the publishers and closes the session; samples still
+queued in a session that is simply dropped at interpreter exit are not guaranteed to leave. An atexit
 hook closes a publisher that was not closed, but only for normal interpreter exit, not for
 ``os._exit`` or a signal that kills the process.
 """
@@ -41,7 +42,7 @@ import msgspec
 import zenoh
 
 from .keys import default_endpoint, make_key
-from .router import open_session
+from .router import drain_to_router, open_session
 
 BATCH_MAX_BYTES = 16 * 1024
 BATCH_MAX_AGE_S = 0.005
@@ -186,6 +187,8 @@ class TelemetryPublisher:
             self._closed = True
             pubs, self._pubs = list(self._pubs.values()), {}
         try:
+            if pubs:
+                drain_to_router(self._session)
             for pub in pubs:
                 pub.undeclare()
         finally:

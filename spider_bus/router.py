@@ -21,6 +21,7 @@ import os
 import signal
 import sys
 import threading
+import time
 
 import zenoh
 
@@ -125,6 +126,24 @@ def open_session(connect: str, *, mode: str = "client", timeout_s: float = 2.0) 
     if "error" in result:
         raise BusUnavailable(f"cannot reach the Zenoh router at {connect}: {result['error']}") from None
     return result["session"]
+
+
+def drain_to_router(session: zenoh.Session, timeout_s: float = 5.0) -> bool:
+    """Return once the router has read everything this session put before the call.
+
+    Zenoh's ``close()`` does not wait for the transmit queue: a process that puts and then closes
+    loses its last messages under load (seen: the last ~2,400 of 189,000 replayed messages, about
+    1.6 s of sim time, in 1 run of 10 with two CPU hogs). A query on the data priority with BLOCK
+    congestion control queues behind those puts on the same link, and the router answers it (no
+    queryable matches ``spider/sync/...``: a final reply at once) only after it has read and
+    routed them. False if no answer came within ``timeout_s``.
+    """
+    t0 = time.monotonic()
+    replies = session.get(f"spider/sync/{session.info.zid()}", congestion_control=zenoh.CongestionControl.BLOCK,
+                          priority=zenoh.Priority.DATA, timeout=timeout_s)
+    for _reply in replies:
+        pass
+    return time.monotonic() - t0 < timeout_s
 
 
 def main(argv=None) -> int:

@@ -15,6 +15,7 @@ import time
 import zenoh
 
 from spider_bus import default_endpoint, open_session
+from spider_bus.router import drain_to_router
 
 from .logfile import MAGIC, TruncatedLogError, iter_raw
 
@@ -95,6 +96,8 @@ def replay(in_path, speed: float | None = None, keys=None, connect: str | None =
                 t0_log = message.log_time
             last_log = message.log_time
     finally:
+        if pubs:
+            drain_to_router(session)        # close() would drop what is still queued
         for pub in pubs.values():
             pub.undeclare()
         if own:
