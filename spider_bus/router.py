@@ -21,7 +21,6 @@ import os
 import signal
 import sys
 import threading
-import time
 
 import zenoh
 
@@ -128,7 +127,7 @@ def open_session(connect: str, *, mode: str = "client", timeout_s: float = 2.0) 
     return result["session"]
 
 
-def drain_to_router(session: zenoh.Session, timeout_s: float = 5.0) -> bool:
+def drain_to_router(session: zenoh.Session, timeout_s: float = 5.0) -> None:
     """Return once the router has read everything this session put before the call.
 
     Zenoh's ``close()`` does not wait for the transmit queue: a process that puts and then closes
@@ -136,14 +135,12 @@ def drain_to_router(session: zenoh.Session, timeout_s: float = 5.0) -> bool:
     1.6 s of sim time, in 1 run of 10 with two CPU hogs). A query on the data priority with BLOCK
     congestion control queues behind those puts on the same link, and the router answers it (no
     queryable matches ``spider/sync/...``: a final reply at once) only after it has read and
-    routed them. False if no answer came within ``timeout_s``.
+    routed them. Waits at most ``timeout_s`` (a router that is gone answers nothing, or at once).
     """
-    t0 = time.monotonic()
     replies = session.get(f"spider/sync/{session.info.zid()}", congestion_control=zenoh.CongestionControl.BLOCK,
                           priority=zenoh.Priority.DATA, timeout=timeout_s)
     for _reply in replies:
         pass
-    return time.monotonic() - t0 < timeout_s
 
 
 def main(argv=None) -> int:
