@@ -20,7 +20,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .mission_item import NAV_LAND, NAV_LOITER_TIME, NAV_TAKEOFF, NAV_WAYPOINT, USER_1, USER_2, MissionItem
+from spider_link.contract import WORLD_COMMANDS
+
+from .mission_item import NAV_LAND, NAV_LOITER_TIME, NAV_TAKEOFF, NAV_WAYPOINT, MissionItem
 
 LAND_REF_FLOOR_M = -0.3        # the landing reference keeps descending to this, below ground
 
@@ -88,7 +90,7 @@ class MissionExecutor:
         cmd = item.command
         prog = self.progress
         altitude = -pos[2]
-        if cmd == USER_1 or cmd == USER_2:
+        if cmd in WORLD_COMMANDS:
             self.world_commands.append(WorldCommand(cmd, (item.param1, item.param2, item.param3, item.param4)))
             return True
         if cmd == NAV_TAKEOFF:

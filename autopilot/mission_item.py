@@ -13,6 +13,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, fields
 
+from spider_link.contract import (FORCE_MAX_ABS_N, FORCE_MAX_DURATION_S, MAV_CMD_USER_1, MAV_CMD_USER_2, SCALE_MAX,
+                                  SCALE_MIN)
+
 # MAV_FRAME
 MAV_FRAME_LOCAL_NED = 1
 MAV_FRAME_MISSION = 2  # "not a position": for items that carry none
@@ -22,8 +25,8 @@ NAV_WAYPOINT = 16  # p1 hold time s, p2 acceptance radius m (0 = default); x, y,
 NAV_LOITER_TIME = 19  # p1 loiter time s; x, y, z
 NAV_LAND = 21  # x, y (NaN = here); descends to the ground, z ignored
 NAV_TAKEOFF = 22  # z = take-off altitude (<= 0, up is negative); x, y ignored
-USER_1 = 31010  # force disturbance: p1..p3 fx, fy, fz N (NED), p4 duration s (0 = until cleared)
-USER_2 = 31011  # perturbation: p1..p4 scales of mass, inertia, thrust coeff, torque coeff
+USER_1 = MAV_CMD_USER_1  # force disturbance: p1..p3 fx, fy, fz N (NED), p4 duration s (0 = until cleared)
+USER_2 = MAV_CMD_USER_2  # perturbation: p1..p4 scales of mass, inertia, thrust coeff, torque coeff
 
 SUPPORTED_COMMANDS = frozenset({NAV_WAYPOINT, NAV_LOITER_TIME, NAV_LAND, NAV_TAKEOFF, USER_1, USER_2})
 SUPPORTED_FRAMES = frozenset({MAV_FRAME_LOCAL_NED, MAV_FRAME_MISSION})
@@ -37,12 +40,9 @@ FRAMES_BY_COMMAND = {
     USER_2: SUPPORTED_FRAMES,
 }
 
-# Limits (inclusive), in the units of the field.
+# Limits (inclusive), in the units of the field; USER_1/USER_2's are the wire contract's.
 MAX_HOLD_S = 3600.0
 MAX_ACCEPT_RADIUS_M = 100.0
-MAX_FORCE_N = 2.0  # per axis; the vehicle weighs ~0.67 N
-MAX_FORCE_DURATION_S = 600.0
-SCALE_MIN, SCALE_MAX = 0.5, 2.0
 MAX_HORIZONTAL_M = 1000.0
 Z_MIN_M, Z_MAX_M = -100.0, 0.5  # z down: up to 100 m above, 0.5 m below the origin
 
@@ -167,8 +167,8 @@ def validate_item(item: MissionItem) -> None:
             _check_position(item, "xy")
     elif cmd == USER_1:
         for f, axis in zip(("param1", "param2", "param3"), "xyz"):
-            _check(item, f, -MAX_FORCE_N, MAX_FORCE_N, f"force f{axis}, N")
-        _check(item, "param4", 0.0, MAX_FORCE_DURATION_S, "duration, s; 0 = until cleared")
+            _check(item, f, -FORCE_MAX_ABS_N, FORCE_MAX_ABS_N, f"force f{axis}, N")
+        _check(item, "param4", 0.0, FORCE_MAX_DURATION_S, "duration, s; 0 = until cleared")
     elif cmd == USER_2:
         for f, name in zip(("param1", "param2", "param3", "param4"), ("mass", "inertia", "thrust coeff", "torque coeff")):
             _check(item, f, SCALE_MIN, SCALE_MAX, f"{name} scale")

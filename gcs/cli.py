@@ -13,6 +13,13 @@ import sys
 import time
 from pathlib import Path
 
+from spider_link.contract import (GCS_REMOTE_PORT, LOOPBACK, MAV_CMD_USER_1, MAV_CMD_USER_2, PX4_SUB_LAND,
+                                  PX4_SUB_LOITER, PX4_SUB_MISSION, PX4_SUB_TAKEOFF, ZENOH_BASE_PORT, instance_ports,
+                                  px4_mode_of, system_id)
+
+_ZENOH_DEFAULT = f"tcp/{LOOPBACK}:{ZENOH_BASE_PORT}+i"     # (help text) the router the launcher embeds for instance i
+_GCS_URL = f"udpin:{LOOPBACK}:{GCS_REMOTE_PORT}"          # where every vehicle sends its ground-station link
+
 
 # ------------------------------------------------------------------------------------------ paper
 
@@ -77,7 +84,7 @@ def _add_stack_options(p: argparse.ArgumentParser) -> None:
                    help="lockstep: SITL and autopilot on two cores busy-polling for each other (fastest alone, "
                         "starves other processes) instead of sharing one core")
     p.add_argument("--zenoh-connect", default=None, metavar="ENDPOINT",
-                   help="join this Zenoh router (e.g. a zenohd) instead of embedding one on tcp/127.0.0.1:7447+i")
+                   help=f"join this Zenoh router (e.g. a zenohd) instead of embedding one on {_ZENOH_DEFAULT}")
     p.add_argument("--no-telemetry", action="store_true", help="no Zenoh telemetry (no router, no capture)")
 
 
@@ -98,13 +105,13 @@ def _add_up(sub) -> None:
 
 
 def _cmd_up(args) -> int:
-    from .launcher import Stack, ports, supervise
+    from .launcher import Stack, supervise
     stack = Stack(_stack_config(args))
-    pt = ports(args.instance)
+    pt = instance_ports(args.instance)
 
     def ready():
-        print(f"instance {args.instance} ready: system id {1 + args.instance}; ground station udp 14550, "
-              f"API udp {pt['api']}, HIL udp {pt['hil']}", flush=True)
+        print(f"instance {args.instance} ready: system id {system_id(args.instance)}; ground station udp "
+              f"{pt.gcs_remote}, API udp {pt.api}, HIL udp {pt.hil}", flush=True)
     return supervise(stack, on_ready=ready)
 
 
@@ -130,7 +137,7 @@ def _cmd_fly(args) -> int:
     from autopilot.mission_item import NAV_LAND
     from .experiments import mission_indexes
     from .fly import ScheduledDisturbance, fly_mission
-    from .launcher import Stack, StackError, ports
+    from .launcher import Stack, StackError
     from .mission_files import MissionFileError, load_mission
     from .vehicle_client import LinkError, VehicleClient
     try:
@@ -139,7 +146,6 @@ def _cmd_fly(args) -> int:
     except (MissionFileError, ValueError, OSError) as exc:
         print(f"spider-gcs fly: {exc}", file=sys.stderr)
         return 2
-    from pathlib import Path
     log_path = None if args.no_log else Path(args.log or f"logs/{Path(args.file).stem}-{args.controller}-i{args.instance}.mcap")
     capture = None
 
@@ -157,7 +163,7 @@ def _cmd_fly(args) -> int:
             stack = Stack(config, on_bus=start_capture if (log_path and config.telemetry) else None).start()
         elif log_path and not args.no_telemetry and args.zenoh_connect:
             start_capture(args.zenoh_connect)
-        url = args.connect or f"udpin:127.0.0.1:{ports(args.instance)['api']}"
+        url = args.connect or f"udpin:{LOOPBACK}:{instance_ports(args.instance).api}"
         client = VehicleClient(url, tlog=str(log_path.with_suffix(".tlog")) if log_path else None)
 
         def progress(seq, total):
@@ -230,8 +236,8 @@ def _with_client(args, action) -> int:
 
 def _add_oneshot(sub, name: str, help_: str, func, extra=None) -> None:
     p = sub.add_parser(name, help=help_, description=help_)
-    p.add_argument("--connect", default="udpin:127.0.0.1:14550",
-                   help="pymavlink URL of the vehicle (default: listen on the ground-station port 14550)")
+    p.add_argument("--connect", default=_GCS_URL,
+                   help=f"pymavlink URL of the vehicle (default: listen on the ground-station port {GCS_REMOTE_PORT})")
     p.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for the vehicle")
     if extra:
         extra(p)
@@ -265,15 +271,21 @@ def _simple(command_id, *params):
     return run
 
 
+# what `status` calls each PX4 sub mode: the commander's state names (its HOLD flies as PX4's LOITER);
+# READY, and anything unknown, reads ARMED or DISARMED
+_STATUS_OF_SUB_MODE = {PX4_SUB_TAKEOFF: "TAKEOFF", PX4_SUB_MISSION: "MISSION", PX4_SUB_LOITER: "HOLD",
+                       PX4_SUB_LAND: "LAND"}
+
+
 def _cmd_status(args) -> int:
+    from .vehicle_client import mavlink
+
     def act(c):
         c.wait_for(lambda m: m.get_type() == "LOCAL_POSITION_NED", args.timeout, "LOCAL_POSITION_NED")
         hb = c.heartbeat
-        armed = bool(hb.base_mode & 128)
-        from autopilot.commander import PX4_SUB
-        sub_mode = (hb.custom_mode >> 24) & 0xFF
-        names = {v: k.name for k, v in PX4_SUB.items() if k.name not in ("DISARMED", "ARMED")}
-        mode = names.get(sub_mode, "ARMED" if armed else "DISARMED") if sub_mode != 1 else ("ARMED" if armed else "DISARMED")
+        armed = bool(hb.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+        _main_mode, sub_mode = px4_mode_of(hb.custom_mode)
+        mode = _STATUS_OF_SUB_MODE.get(sub_mode, "ARMED" if armed else "DISARMED")
         pos = c.conn.messages["LOCAL_POSITION_NED"]
         print(f"system {c.target}: {mode}, armed={armed}, status={hb.system_status}, "
               f"position NED ({pos.x:.3f}, {pos.y:.3f}, {pos.z:.3f}) m at t={pos.time_boot_ms / 1000:.3f} s")
@@ -284,7 +296,7 @@ def _add_param(sub) -> None:
     p = sub.add_parser("param", help="parameter protocol: get, set, save, load")
     p.add_argument("action", choices=("get", "set", "save", "load"))
     p.add_argument("args", nargs="*", help="get NAME | set NAME VALUE | save FILE | load FILE")
-    p.add_argument("--connect", default="udpin:127.0.0.1:14550")
+    p.add_argument("--connect", default=_GCS_URL)
     p.add_argument("--timeout", type=float, default=10.0)
     p.set_defaults(func=_cmd_param)
 
@@ -333,10 +345,10 @@ def _add_vehicle_commands(sub) -> None:
     _add_oneshot(sub, "land", "land here", _simple(21))
     _add_oneshot(sub, "start", "start the uploaded mission", _simple(300, 0, 0))
     _add_oneshot(sub, "disturb", "external force FX FY FZ [N, NED] for DURATION [s] (MAV_CMD_USER_1)",
-                 _simple(31010, "fx", "fy", "fz", "duration"),
+                 _simple(MAV_CMD_USER_1, "fx", "fy", "fz", "duration"),
                  lambda p: [p.add_argument(n, type=float) for n in ("fx", "fy", "fz", "duration")])
     _add_oneshot(sub, "perturb", "process perturbation scales (MAV_CMD_USER_2; 1.0 = nominal)",
-                 _simple(31011, "mass", "inertia", "thrust", "torque"),
+                 _simple(MAV_CMD_USER_2, "mass", "inertia", "thrust", "torque"),
                  lambda p: [p.add_argument(f"--{n}", type=float, default=1.0) for n in ("mass", "inertia", "thrust", "torque")])
     _add_oneshot(sub, "status", "print the vehicle's state and position", _cmd_status)
 
@@ -351,17 +363,18 @@ def _add_capture(sub) -> None:
     p.add_argument("out", help="output .mcap file")
     p.add_argument("--instance", "-i", type=int, default=0)
     p.add_argument("--keys", default=None, help="key expression (default spider/<i>/**)")
-    p.add_argument("--zenoh-connect", default=None, metavar="ENDPOINT", help="router (default tcp/127.0.0.1:7447+i)")
+    p.add_argument("--zenoh-connect", default=None, metavar="ENDPOINT", help=f"router (default {_ZENOH_DEFAULT})")
     p.set_defaults(func=_cmd_capture)
 
 
 def _cmd_capture(args) -> int:
+    from spider_bus import default_endpoint
     from spider_bus.router import BusUnavailable
     from .telemetry.capture import Capture
     keys = args.keys or f"spider/{args.instance}/**"
     try:
-        cap = Capture(args.out, keys=keys, connect=args.zenoh_connect or f"tcp/127.0.0.1:{7447 + args.instance}")
-    except (BusUnavailable, OSError) as exc:
+        cap = Capture(args.out, keys=keys, connect=args.zenoh_connect or default_endpoint(args.instance))
+    except (BusUnavailable, OSError, ValueError) as exc:
         print(f"spider-gcs capture: {exc}", file=sys.stderr)
         return 1
     print(f"capturing {keys} from {cap.endpoint} into {args.out} (Ctrl-C to stop)", file=sys.stderr, flush=True)
@@ -406,7 +419,8 @@ def _add_replay(sub) -> None:
     g.add_argument("--fast", action="store_true", help="as fast as possible")
     p.add_argument("--keys", action="append", default=None, help="only these key expressions (repeatable)")
     p.add_argument("--instance", "-i", type=int, default=None, help="republish as this instance")
-    p.add_argument("--zenoh-connect", default=None, metavar="ENDPOINT", help="router (default tcp/127.0.0.1:7447)")
+    p.add_argument("--zenoh-connect", default=None, metavar="ENDPOINT",
+                   help=f"router (default tcp/{LOOPBACK}:{ZENOH_BASE_PORT})")
     p.set_defaults(func=_cmd_replay)
 
 
@@ -466,19 +480,19 @@ def _cmd_report(args) -> int:
 def _add_watch(sub) -> None:
     p = sub.add_parser("watch", help="live terminal view of a running vehicle from Zenoh")
     p.add_argument("--instance", "-i", type=int, default=0)
-    p.add_argument("--zenoh-connect", default=None, metavar="ENDPOINT", help="router (default tcp/127.0.0.1:7447+i)")
+    p.add_argument("--zenoh-connect", default=None, metavar="ENDPOINT", help=f"router (default {_ZENOH_DEFAULT})")
     p.add_argument("--duration", type=float, default=0.0, help="stop after this many seconds (0 = until Ctrl-C)")
     p.add_argument("--interval", type=float, default=0.5, help="refresh period [s]")
     p.set_defaults(func=_cmd_watch)
 
 
 def _cmd_watch(args) -> int:
+    from spider_bus import default_endpoint
     from spider_bus.router import BusUnavailable
     from .telemetry.watch import watch
     try:
-        return watch(args.instance, args.zenoh_connect or f"tcp/127.0.0.1:{7447 + args.instance}",
-                     args.duration, args.interval)
-    except BusUnavailable as exc:
+        return watch(args.instance, args.zenoh_connect or default_endpoint(args.instance), args.duration, args.interval)
+    except (BusUnavailable, ValueError) as exc:
         print(f"spider-gcs watch: {exc}", file=sys.stderr)
         return 1
 

@@ -13,11 +13,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from autopilot.mission_item import MissionItem
+from spider_link.contract import MAV_CMD_USER_1, PX4_MODE_MISSION
 
 from .experiments import Samples
 from .vehicle_client import LinkError, VehicleClient, mavlink
-
-PX4_MISSION_MODE = (4 << 16) | (4 << 24)
 
 
 @dataclass(frozen=True)
@@ -85,7 +84,7 @@ def fly_mission(client: VehicleClient, items: list[MissionItem], disturbances=()
             log.ref[msg.time_boot_ms] = (msg.x, msg.y, msg.z)
         elif kind == "HEARTBEAT" and msg.get_srcComponent() == mavlink.MAV_COMP_ID_AUTOPILOT1:
             armed = bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
-            if armed and msg.custom_mode == PX4_MISSION_MODE:
+            if armed and msg.custom_mode == PX4_MODE_MISSION:
                 state["mission_seen"] = True
             state["armed_seen"] |= armed
             state["armed"] = armed
@@ -110,7 +109,7 @@ def fly_mission(client: VehicleClient, items: list[MissionItem], disturbances=()
             client.pump(0.05)
             if pending and log.t0_ms is not None and log.t_ms and (log.t_ms[-1] - log.t0_ms) * 1e-3 >= pending[0].at_s:
                 d = pending.pop(0)
-                client.command(31010, *d.force_n, d.duration_s)
+                client.command(MAV_CMD_USER_1, *d.force_n, d.duration_s)
                 log.acks.append(f"USER_1 {d.force_n} N for {d.duration_s} s at t={d.at_s} s: accepted")
             if state["armed_seen"] and not state.get("armed", True) and log.reached:
                 break

@@ -1,9 +1,9 @@
 """Launcher: start a SITL and an autopilot for instance i, wait until ready, supervise, stop cleanly.
 
-Ports of instance i (DESIGN.md): HIL 4560+i (SITL), GCS link 18570+i -> 14550, API link
-14580+i -> 14540+i (autopilot), Zenoh router 7447+i. Readiness is checked on the API port by a
-short-lived listener that is closed again once the vehicle's heartbeat says it has sensor data
-(MAV_STATE_STANDBY), so the user's MAVSDK or script can bind it afterwards.
+Ports of instance i are spider_link.contract.instance_ports: HIL (SITL), GCS and API links
+(autopilot), Zenoh router (embedded here unless told to join one). Readiness is checked on the API
+port by a short-lived listener that is closed again once the vehicle's heartbeat says it has sensor
+data (MAV_STATE_STANDBY), so the user's MAVSDK or script can bind it afterwards.
 
 In lockstep the two processes alternate, and waking a blocked process on the other core costs
 ~35 us here. By default both are pinned to core (i mod ncpu) and block: square flight 76x real time
@@ -26,6 +26,7 @@ import time
 from dataclasses import dataclass, field
 
 from spider_link.affinity import keep_helpers_off
+from spider_link.contract import LOOPBACK, MAX_INSTANCE, check_instance, instance_ports
 
 PR_SET_PDEATHSIG = 1
 _START_CPUS = os.sched_getaffinity(0)     # before any Stack narrows this process's threads
@@ -56,19 +57,10 @@ def _child_setup(cpus: int | set[int] | None = None):
     return setup
 
 
-MAX_INSTANCE = 39
-
-
-def check_instance(instance: int) -> None:
-    """Instance numbers whose ports collide with another's are refused: 10 (its API port 14540+10 is
-    the ground-station port 14550) and 40+ (14540+i would be instance i-40's local API port 14580+i-40)."""
-    if not 0 <= instance <= MAX_INSTANCE or instance == 10:
-        raise ValueError(f"instance {instance}: use 0..9 or 11..{MAX_INSTANCE} (10 and 40+ collide with other ports)")
-
-
 def ports(instance: int) -> dict[str, int]:
-    return {"hil": 4560 + instance, "gcs_local": 18570 + instance, "api_local": 14580 + instance,
-            "api": 14540 + instance, "zenoh": 7447 + instance}
+    """The ports instance i binds or owns by name; not the ground station's (shared by every instance)."""
+    p = instance_ports(instance)
+    return {"hil": p.hil, "gcs_local": p.gcs_local, "api_local": p.api_local, "api": p.api, "zenoh": p.zenoh}
 
 
 def instance_is_free(instance: int) -> bool:
@@ -76,7 +68,7 @@ def instance_is_free(instance: int) -> bool:
         for kind in (socket.SOCK_DGRAM, socket.SOCK_STREAM):
             s = socket.socket(socket.AF_INET, kind)
             try:
-                s.bind(("127.0.0.1", port))
+                s.bind((LOOPBACK, port))
             except OSError:
                 return False
             finally:
@@ -84,9 +76,17 @@ def instance_is_free(instance: int) -> bool:
     return True
 
 
+def _is_valid_instance(instance: int) -> bool:
+    try:
+        check_instance(instance)
+    except ValueError:
+        return False
+    return True
+
+
 def free_instance(start: int = 0, stop: int = MAX_INSTANCE + 1) -> int:
     for i in range(start, min(stop, MAX_INSTANCE + 1)):
-        if i != 10 and instance_is_free(i):
+        if _is_valid_instance(i) and instance_is_free(i):
             return i
     raise RuntimeError(f"no free instance in {start}..{stop - 1}")
 
@@ -141,7 +141,8 @@ class Stack:
         if c.params_file:
             ap += ["--params", c.params_file]
         if c.telemetry:
-            self.endpoint = c.zenoh_connect or f"tcp/127.0.0.1:{ports(c.instance)['zenoh']}"
+            from spider_bus.keys import default_endpoint
+            self.endpoint = c.zenoh_connect or default_endpoint(c.instance)
             sitl += ["--zenoh-connect", self.endpoint]
             ap += ["--zenoh-connect", self.endpoint]
         if cpu is not None:
@@ -186,7 +187,7 @@ class Stack:
         """Heartbeat with MAV_STATE_STANDBY on the API port, from a listener closed right after."""
         from .vehicle_client import LinkError, VehicleClient
         deadline = time.monotonic() + timeout_s
-        url = f"udpin:127.0.0.1:{ports(self.config.instance)['api']}"
+        url = f"udpin:{LOOPBACK}:{instance_ports(self.config.instance).api}"
         while True:
             self.check_alive()
             try:

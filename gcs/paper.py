@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from autopilot.mission_item import USER_1
+from spider_link.contract import MAV_CMD_USER_1
 
 from .experiments import CONTROLLERS, Experiment, evaluate, paper_experiments
 from .inprocess import FlightRecord, fly_experiment
@@ -326,7 +326,7 @@ def _fig_attitude(exp: Experiment, rec: FlightRecord, variant: str, out_dir: Pat
 
 def _disturbance_interval(exp: Experiment) -> tuple[float, float]:
     t_d = float(exp.metrics.get("t_disturbance_s", math.nan))
-    dur = next((it.param4 for it in exp.mission if it.command == USER_1), 0.0)
+    dur = next((it.param4 for it in exp.mission if it.command == MAV_CMD_USER_1), 0.0)
     return t_d, t_d + float(dur)
 
 

@@ -13,13 +13,13 @@ import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
-from autopilot.mission_item import USER_2
 from sitl.vehicle_params import Perturbation
+from spider_link.contract import LOOPBACK, MAV_CMD_USER_2, instance_ports
 
 from .experiments import Experiment
 from .fly import fly_mission
 from .inprocess import FlightRecord, experiment_params
-from .launcher import Stack, StackConfig, free_instance, ports
+from .launcher import Stack, StackConfig, free_instance
 from .telemetry.capture import Capture
 from .telemetry.report import record_from_capture
 from .vehicle_client import VehicleClient
@@ -44,7 +44,7 @@ def fly_experiment_stack(exp: Experiment, controller: str, variant: str, instanc
     report = None
     try:
         stack.start()
-        client = VehicleClient(f"udpin:127.0.0.1:{ports(instance)['api']}")
+        client = VehicleClient(f"udpin:{LOOPBACK}:{instance_ports(instance).api}")
         try:
             overrides = {**exp.params, **exp.variants[variant]}
             for name in overrides:
@@ -52,7 +52,7 @@ def fly_experiment_stack(exp: Experiment, controller: str, variant: str, instanc
             world = []
             if exp.perturbation != Perturbation():
                 p = exp.perturbation
-                world.append((USER_2, (p.mass, p.inertia, p.thrust, p.torque)))
+                world.append((MAV_CMD_USER_2, (p.mass, p.inertia, p.thrust, p.torque)))
             # the record comes from the capture, so the MAVLink position streams stay at their
             # default 50 Hz (fly's own indexes want 200 Hz; here they would only cost the client)
             fly_mission(client, exp.mission, world_commands=world, timeout_s=timeout_s, stream_interval_us=20_000)

@@ -17,6 +17,7 @@ import time  # noqa: E402
 from pymavlink import mavutil  # noqa: E402
 
 from autopilot.mission_item import MissionItem  # noqa: E402
+from spider_link.contract import decode_param, encode_param, is_int_param_type  # noqa: E402
 from spider_link.fastlink import STREAM_MESSAGES, FastLink, decode_in_order  # noqa: E402
 
 mavlink = mavutil.mavlink
@@ -33,18 +34,10 @@ class LinkError(RuntimeError):
     pass
 
 
-_INT_PARAM_FORMATS = {mavlink.MAV_PARAM_TYPE_UINT8: "<B", mavlink.MAV_PARAM_TYPE_INT8: "<b",
-                      mavlink.MAV_PARAM_TYPE_UINT16: "<H", mavlink.MAV_PARAM_TYPE_INT16: "<h",
-                      mavlink.MAV_PARAM_TYPE_UINT32: "<I", mavlink.MAV_PARAM_TYPE_INT32: "<i"}
-
-
 def param_value(msg) -> float:
     """The value of a PARAM_VALUE: integer types are encoded bytewise in the float field (the vehicle's
     AUTOPILOT_VERSION says MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE, as PX4's does)."""
-    fmt = _INT_PARAM_FORMATS.get(msg.param_type)
-    if fmt is None:
-        return msg.param_value
-    return float(struct.unpack(fmt, struct.pack("<f", msg.param_value)[:struct.calcsize(fmt)])[0])
+    return decode_param(msg.param_value, msg.param_type)
 
 
 def result_name(result: int) -> str:
@@ -252,15 +245,13 @@ class VehicleClient:
 
         A parameter whose type is known to be an integer (from an earlier PARAM_VALUE) is sent bytewise with
         its type, as ground stations do; otherwise as REAL32 (the vehicle takes that for integers too)."""
-        ptype = self.param_types.get(name, mavlink.MAV_PARAM_TYPE_REAL32)
-        fmt = _INT_PARAM_FORMATS.get(ptype)
-        wire = value
-        try:
-            if fmt is None or not (math.isfinite(value) and value == int(value)):
-                raise ValueError
-            wire = struct.unpack("<f", struct.pack(fmt, int(value)).ljust(4, b"\0"))[0]
-        except (ValueError, struct.error):
-            ptype, wire = mavlink.MAV_PARAM_TYPE_REAL32, value
+        ptype, wire = mavlink.MAV_PARAM_TYPE_REAL32, value
+        known = self.param_types.get(name)
+        if is_int_param_type(known):
+            try:
+                ptype, wire = known, encode_param(value, known)
+            except ValueError:                # not an integer of that type: sent as REAL32, the vehicle answers
+                pass
         self.conn.mav.param_set_send(self.target, mavlink.MAV_COMP_ID_AUTOPILOT1, name.encode(), wire, ptype)
         got = param_value(self.wait_for(lambda m: m.get_type() == "PARAM_VALUE" and m.param_id == name, timeout_s,
                                         f"PARAM_VALUE {name}"))

@@ -8,6 +8,7 @@ import signal
 import sys
 
 from spider_link.affinity import keep_helpers_off, pin_main_thread
+from spider_link.contract import HIL_BASE_PORT, LOOPBACK, PERTURBATION_FIELDS, ZENOH_BASE_PORT, instance_ports
 
 from .hil_server import HilServer, StallTimeout
 from .rigid_body import initial_state
@@ -15,16 +16,15 @@ from .sensors import SensorNoise, Sensors
 from .vehicle import Vehicle
 from .vehicle_params import Perturbation, VehicleParams
 
-HIL_BASE_PORT = 4560
-
 
 def parse_perturbation(text: str) -> Perturbation:
     """'thrust=1.3,torque=1.3' -> Perturbation; names mass, inertia, thrust, torque."""
     values = {}
     for part in filter(None, text.split(",")):
         name, sep, value = part.partition("=")
-        if not sep or name not in ("mass", "inertia", "thrust", "torque"):
-            raise argparse.ArgumentTypeError(f"bad perturbation {part!r}: expected NAME=SCALE, NAME in mass, inertia, thrust, torque")
+        if not sep or name not in PERTURBATION_FIELDS:
+            raise argparse.ArgumentTypeError(f"bad perturbation {part!r}: expected NAME=SCALE, NAME in "
+                                             f"{', '.join(PERTURBATION_FIELDS)}")
         try:
             values[name] = float(value)
         except ValueError:
@@ -39,7 +39,7 @@ def parse_perturbation(text: str) -> Perturbation:
 
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="spider-sitl", description=__doc__)
-    ap.add_argument("--instance", "-i", type=int, default=0, help="instance number i: HIL port 4560+i")
+    ap.add_argument("--instance", "-i", type=int, default=0, help=f"instance number i: HIL port {HIL_BASE_PORT}+i")
     ap.add_argument("--hil-port", type=int, help="override the HIL UDP port")
     mode = ap.add_mutually_exclusive_group()
     mode.add_argument("--lockstep", action="store_true", default=True, help="lockstep with the autopilot (default)")
@@ -61,7 +61,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="lockstep: busy-poll this long for the answer before blocking (use when on separate cores)")
     ap.add_argument("--duration", type=float, default=0.0, help="stop after this much sim time [s] (0 = run until stopped)")
     ap.add_argument("--zenoh-connect", default=None, metavar="ENDPOINT",
-                    help="publish telemetry to the Zenoh router at ENDPOINT (e.g. tcp/127.0.0.1:7447); off if not given")
+                    help=f"publish telemetry to the Zenoh router at ENDPOINT (e.g. tcp/{LOOPBACK}:{ZENOH_BASE_PORT}); "
+                         "off if not given")
     ap.add_argument("--state-decimation", type=int, default=1,
                     help="publish sitl/state every N-th physics step (default 1: the physics rate)")
     return ap
@@ -77,14 +78,14 @@ def main(argv=None) -> int:
         return 2
     noise = SensorNoise(0.005, 0.002, 0.05, 0.02, 0.05, 0.01) if args.noise else SensorNoise()
     vehicle = Vehicle(VehicleParams(motor_tau_s=args.motor_tau), args.perturb, physics_dt_us, initial_state())
-    port = args.hil_port or HIL_BASE_PORT + args.instance
+    port = args.hil_port or instance_ports(args.instance).hil
     try:
         server = HilServer(vehicle, Sensors(noise, args.seed), port, control_dt_us, lockstep=not args.realtime,
                            speed=args.speed, stall_warn_s=args.stall_warn, stall_timeout_s=args.stall_timeout,
                            sonar=args.sonar, duration_s=args.duration,
                            spin_s=args.spin_us * 1e-6)
     except OSError as exc:
-        print(f"spider-sitl: cannot bind udp 127.0.0.1:{port}: {exc}", file=sys.stderr)
+        print(f"spider-sitl: cannot bind udp {LOOPBACK}:{port}: {exc}", file=sys.stderr)
         return 1
 
     if args.zenoh_connect:

@@ -29,14 +29,13 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from spider_link import hil_codec
+from spider_link.contract import LOOPBACK, MAV_CMD_USER_1, MAV_CMD_USER_2, SIM_SYSTEM_ID
 from spider_link.fastlink import HIL_MESSAGES, FastLink, parse_datagram
 
 from .sensors import SENSOR_LEN, Sensors
 from .vehicle import ForceDisturbance, Vehicle
 from .vehicle_params import Perturbation
 
-MAV_CMD_USER_1 = 31010
-MAV_CMD_USER_2 = 31011
 LOCKSTEP_POLL_S = 0.05              # how often a lockstep wait looks up (stall reports, signals)
 
 
@@ -61,7 +60,7 @@ class HilServer:
     def __init__(self, vehicle: Vehicle, sensors: Sensors, port: int, control_dt_us: int = 5000,
                  lockstep: bool = True, speed: float = 0.0, stall_warn_s: float = 1.0,
                  stall_timeout_s: float = 0.0, sonar: bool = True, duration_s: float = 0.0,
-                 host: str = "127.0.0.1", log=None, spin_s: float = 0.0):
+                 host: str = LOOPBACK, log=None, spin_s: float = 0.0):
         if control_dt_us % vehicle.physics_dt_us:
             raise ValueError("control period must be a multiple of the physics step")
         self.vehicle = vehicle
@@ -78,9 +77,9 @@ class HilServer:
         self.log = log or (lambda msg: print(f"spider-sitl: {msg}", file=sys.stderr, flush=True))
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind((host, port))
-        self.mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=mavlink.MAV_COMP_ID_SYSTEM_CONTROL)
+        self.mav = mavlink.MAVLink(None, srcSystem=SIM_SYSTEM_ID, srcComponent=mavlink.MAV_COMP_ID_SYSTEM_CONTROL)
         self.mav.robust_parsing = True
-        self.fast = FastLink(1, mavlink.MAV_COMP_ID_SYSTEM_CONTROL, HIL_MESSAGES)
+        self.fast = FastLink(SIM_SYSTEM_ID, mavlink.MAV_COMP_ID_SYSTEM_CONTROL, HIL_MESSAGES)
         # the compiled hot path (spider_link.hil_codec) works in these preallocated buffers
         self.seq = 0
         self._out = hil_codec.new_frame_buffer()
@@ -195,7 +194,7 @@ class HilServer:
         sensor = self.sensors.sample_into(v.state, v.acceleration_ned(), self._sensor)
         if self.telemetry:
             self.telemetry.sensors(t_us, sensor)
-        n, frames = hil_codec.pack_sensor_frame(self._out, self._scratch, self.seq, 1,
+        n, frames = hil_codec.pack_sensor_frame(self._out, self._scratch, self.seq, SIM_SYSTEM_ID,
                                                 mavlink.MAV_COMP_ID_SYSTEM_CONTROL, t_us, sensor, v.state,
                                                 self.sonar)
         self.seq = (self.seq + frames) & 0xFF

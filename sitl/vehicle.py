@@ -5,10 +5,11 @@ runner use, so the two integrate exactly the same physics.
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
+
+from spider_link.contract import check_force
 
 from .rigid_body import initial_state, integrate
 from .vehicle_params import Perturbation, VehicleParams
@@ -25,17 +26,10 @@ class ForceDisturbance:
     start_us: int
     duration_us: int = 0
 
-    MAX_ABS_N = 2.0          # ~3 vehicle weights: more is a typo, not an experiment
-    MAX_DURATION_S = 600.0
-
     @classmethod
     def from_command(cls, fx: float, fy: float, fz: float, duration_s: float, start_us: int) -> "ForceDisturbance":
-        """Validate MAV_CMD_USER_1 params; raises ValueError naming the bad field."""
-        for name, v in (("fx", fx), ("fy", fy), ("fz", fz)):
-            if not math.isfinite(v) or abs(v) > cls.MAX_ABS_N:
-                raise ValueError(f"{name}={v!r} N outside [-{cls.MAX_ABS_N}, {cls.MAX_ABS_N}]")
-        if not math.isfinite(duration_s) or not 0.0 <= duration_s <= cls.MAX_DURATION_S:
-            raise ValueError(f"duration={duration_s!r} s outside [0, {cls.MAX_DURATION_S}]")
+        """The disturbance of MAV_CMD_USER_1 params (spider_link.contract.check_force: ValueError naming the field)."""
+        check_force(fx, fy, fz, duration_s)
         return cls((float(fx), float(fy), float(fz)), int(start_us), int(round(duration_s * 1e6)))
 
     @property

@@ -20,6 +20,8 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from spider_link.contract import check_scales
+
 GRAVITY_M_S2 = 9.81
 AIR_DENSITY_KG_M3 = 1.184
 ROTOR_RADIUS_M = 0.033
@@ -45,14 +47,9 @@ class Perturbation:
     thrust: float = 1.0
     torque: float = 1.0
 
-    RANGE = (0.5, 2.0)
-
     def validate(self) -> None:
-        lo, hi = self.RANGE
-        for name in ("mass", "inertia", "thrust", "torque"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and lo <= value <= hi):
-                raise ValueError(f"perturbation {name} scale {value!r} outside [{lo}, {hi}]")
+        """ValueError naming the scale outside the contract's range (spider_link.contract.check_scales)."""
+        check_scales(self.mass, self.inertia, self.thrust, self.torque)
 
 
 @dataclass(frozen=True)

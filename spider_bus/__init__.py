@@ -6,11 +6,11 @@ reliably with blocking congestion control so a capture can prove it is complete.
 
 This package imports nothing from sitl, autopilot or gcs; all three may import it.
 """
-from .keys import BASE_PORT, KEY_ROOT, default_endpoint, make_key, parse_key, topic_of_key
+from .keys import KEY_ROOT, default_endpoint, make_key, parse_key, topic_of_key
 from .router import BusUnavailable, local_router, open_session, start_router
 from .publisher import TelemetryPublisher
 
 __all__ = [
-    "BASE_PORT", "KEY_ROOT", "default_endpoint", "make_key", "parse_key", "topic_of_key",
+    "KEY_ROOT", "default_endpoint", "make_key", "parse_key", "topic_of_key",
     "BusUnavailable", "local_router", "open_session", "start_router", "TelemetryPublisher",
 ]

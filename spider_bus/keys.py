@@ -1,8 +1,9 @@
 """Key expressions of the telemetry bus: ``spider/<instance>/<source>/<topic>``."""
 from __future__ import annotations
 
+from spider_link.contract import LOOPBACK, instance_ports
+
 KEY_ROOT = "spider"
-BASE_PORT = 7447                      # router of instance i listens on tcp/127.0.0.1:7447+i
 SOURCES = ("sitl", "autopilot")
 _FORBIDDEN = set("*$?#")              # zenoh wildcard / reserved characters
 
@@ -11,7 +12,7 @@ def default_endpoint(instance: int) -> str:
     """The loopback router endpoint the launcher embeds for instance ``i``."""
     if not isinstance(instance, int) or instance < 0:
         raise ValueError(f"instance must be an int >= 0, got {instance!r}")
-    return f"tcp/127.0.0.1:{BASE_PORT + instance}"
+    return f"tcp/{LOOPBACK}:{instance_ports(instance).zenoh}"
 
 
 def check_topic(topic: str) -> str:

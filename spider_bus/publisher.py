@@ -68,7 +68,7 @@ class TelemetryPublisher:
 
     def __init__(self, instance: int, source: str, connect: str | None = None, *,
                  open_timeout_s: float = 2.0):
-        """Connect to the router at ``connect`` (default ``tcp/127.0.0.1:7447+instance``).
+        """Connect to the router at ``connect`` (default: instance's own, ``keys.default_endpoint``).
 
         Raises spider_bus.BusUnavailable within about ``open_timeout_s`` if it cannot be reached.
         """

@@ -87,7 +87,7 @@ def start_router(endpoint: str = default_endpoint(0)) -> zenoh.Session:
 
 
 def open_session(connect: str, *, mode: str = "client", timeout_s: float = 2.0) -> zenoh.Session:
-    """Open a session to the router at ``connect`` (e.g. ``tcp/127.0.0.1:7447``).
+    """Open a session to the router at ``connect`` (e.g. ``keys.default_endpoint(0)``).
 
     Retries for up to ``timeout_s`` (so a router starting at the same time is found), then raises
     BusUnavailable. A watchdog thread bounds the wait even if the connect itself hangs.

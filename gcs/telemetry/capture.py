@@ -353,7 +353,7 @@ def main(argv=None) -> int:
     ap.add_argument("out", help="output .mcap file")
     ap.add_argument("--instance", "-i", type=int, default=0)
     ap.add_argument("--keys", default=None, help="key expression (default spider/<i>/**)")
-    ap.add_argument("--connect", default=None, help="router endpoint (default tcp/127.0.0.1:7447+i)")
+    ap.add_argument("--connect", default=None, help=f"router endpoint (default {default_endpoint(0)}+i)")
     args = ap.parse_args(argv)
     keys = args.keys or f"spider/{args.instance}/**"
     cap = Capture(args.out, keys=keys, connect=args.connect or default_endpoint(args.instance))

@@ -115,7 +115,7 @@ def main(argv=None) -> int:
     ap.add_argument("mcap")
     ap.add_argument("--speed", type=float, default=None, help="S x real time (default: as fast as possible)")
     ap.add_argument("--keys", action="append", default=None, help="key expression filter (repeatable)")
-    ap.add_argument("--connect", default=None, help="router endpoint (default tcp/127.0.0.1:7447)")
+    ap.add_argument("--connect", default=None, help=f"router endpoint (default {default_endpoint(0)})")
     ap.add_argument("--instance", type=int, default=None, help="republish under spider/<instance>/")
     args = ap.parse_args(argv)
     print(json.dumps(replay(args.mcap, args.speed, args.keys, args.connect, instance=args.instance)))
