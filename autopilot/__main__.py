@@ -4,22 +4,20 @@ from __future__ import annotations
 import argparse
 import gc
 import resource
-import math
 import selectors
 import signal
 import sys
 import time
 
 from spider_link.affinity import keep_helpers_off, pin_main_thread
+from spider_link.contract import instance_ports, system_id, validate_world_command
 
 from .commander import FlightStack
-from .links.gcs import GcsLink
-from .links.hil import HilClient
-from .mission_item import USER_1, USER_2
+from .mavlink.ground_link import GroundLink
+from .mavlink.hil_client import HilClient
 from .param_file import load_param_file
 from .params import LAW_NAMES, ParamError, ParamStore
 
-HIL_BASE_PORT = 4560
 GCS_POLL_INTERVAL_S = 0.002         # while frames flow: how often the ground links are looked at (wall)
 FLOW_TIMEOUT_S = 0.02               # no frame for this long: back to waiting on every link
 
@@ -28,22 +26,7 @@ def log(msg: str) -> None:
     print(f"spider-autopilot: {msg}", file=sys.stderr, flush=True)
 
 
-def validate_world_command(command: int, params) -> None:
-    """The same limits the SITL applies, checked before forwarding: nothing is applied halfway."""
-    if command == USER_1:
-        fx, fy, fz, dur = params[:4]
-        for name, v in (("fx", fx), ("fy", fy), ("fz", fz)):
-            if not math.isfinite(v) or abs(v) > 2.0:
-                raise ValueError(f"{name}={v!r} N outside [-2, 2]")
-        if not math.isfinite(dur) or not 0.0 <= dur <= 600.0:
-            raise ValueError(f"duration={dur!r} s outside [0, 600]")
-    elif command == USER_2:
-        for name, v in zip(("mass", "inertia", "thrust", "torque"), params[:4]):
-            if not math.isfinite(v) or not 0.5 <= v <= 2.0:
-                raise ValueError(f"{name} scale {v!r} outside [0.5, 2.0]")
-
-
-def _fly_frames(frames, stack: FlightStack, gcs: GcsLink, hil: HilClient, tel=None) -> None:
+def _fly_frames(frames, stack: FlightStack, gcs: GroundLink, hil: HilClient, tel=None) -> None:
     """One control step per frame: update, telemetry, streams and world commands, then the actuators."""
     for t_us, meas in frames:
         try:
@@ -69,7 +52,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--control-rate", type=float, default=200.0, help="control rate [Hz] (must match the SITL)")
     ap.add_argument("--gcs-port", type=int, help="local port of the ground-station link (default 18570+i)")
     ap.add_argument("--api-port", type=int, help="local port of the API link (default 14580+i)")
-    ap.add_argument("--gcs-remote", type=int, default=14550, help="ground station port (default 14550)")
+    ap.add_argument("--gcs-remote", type=int, help="ground station port (default 14550)")
     ap.add_argument("--api-remote", type=int, help="API client port (default 14540+i)")
     ap.add_argument("--cpu", type=int, default=None,
                     help="pin the main (control) thread to this core, after the telemetry threads have started")
@@ -93,13 +76,13 @@ def main(argv=None) -> int:
         return 2
     control_dt_us = int(round(1e6 / args.control_rate))
     stack = FlightStack(params, control_dt_us)
-    hil = HilClient(args.hil_port or HIL_BASE_PORT + args.instance, 1 + args.instance, log=log)
+    hil = HilClient(args.hil_port or instance_ports(args.instance).hil, system_id(args.instance), log=log)
 
     def forward(command, p):
-        validate_world_command(command, p)
-        hil.send_world_command(command, p)
+        # the same limits the SITL applies, checked before forwarding: nothing is applied halfway
+        hil.send_world_command(command, validate_world_command(command, p))
     try:
-        gcs = GcsLink(stack, args.instance, forward, args.gcs_port, args.api_port, args.gcs_remote, args.api_remote,
+        gcs = GroundLink(stack, args.instance, forward, args.gcs_port, args.api_port, args.gcs_remote, args.api_remote,
                       log=log)
     except OSError as exc:
         log(f"cannot bind the GCS link: {exc}")
@@ -132,7 +115,7 @@ def main(argv=None) -> int:
     sel.register(hil.sock, selectors.EVENT_READ, "hil")
     for s in gcs.sockets():
         sel.register(s, selectors.EVENT_READ, "gcs")
-    log(f"system {1 + args.instance}, controller {args.controller}, HIL -> udp {hil.sim_addr[0]}:{hil.sim_addr[1]}")
+    log(f"system {system_id(args.instance)}, controller {args.controller}, HIL -> udp {hil.sim_addr[0]}:{hil.sim_addr[1]}")
     spin_s = args.spin_us * 1e-6
 
     def next_frames():

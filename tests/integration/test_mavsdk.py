@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from autopilot.links.gcs import HOME_LAT_DEG, HOME_LON_DEG
+from autopilot.mavlink.messages import HOME_LAT_DEG, HOME_LON_DEG
 from gcs.launcher import StackConfig, ports
 from gcs.mission_files import load_mission
 from gcs.vehicle_client import VehicleClient

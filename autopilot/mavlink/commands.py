@@ -1,0 +1,242 @@
+"""The command protocol (mavlink.io "Command Protocol"): COMMAND_LONG and COMMAND_INT.
+
+Each command is answered with one COMMAND_ACK addressed to the sender. A re-send with a higher
+`confirmation` and the same parameters within CMD_RETRY_WINDOW_S of the first is answered with the
+first's result and not acted on again (the retry cache). Results (MAV_RESULT): ACCEPTED;
+TEMPORARILY_REJECTED when retrying later will work (arming before sensor data, or while the
+simulator has been silent for HIL_SILENT_S, or while not at rest on the ground); DENIED for an
+invalid parameter (out-of-range disturbance, takeoff altitude, item number, arm value); FAILED when
+the vehicle state must change first (takeoff or mission start while disarmed, no mission, disarm in
+flight without force); UNSUPPORTED for commands, modes and messages this vehicle does not have.
+IN_PROGRESS is not used: no command here runs on after its ACK in the protocol's sense (takeoff,
+land and missions are flight modes, reported by HEARTBEAT, EXTENDED_SYS_STATE and the mission
+messages, as PX4 does). A reason, when there is one, goes out as STATUSTEXT before the ACK, so a
+client acting on the ACK (raising on a refusal, say) already has it.
+
+Supported (the table `CommandProtocol._table`): COMPONENT_ARM_DISARM (force = 21196), NAV_TAKEOFF
+(param7 altitude, default 1 m), NAV_LAND, MISSION_START (param1 first item), DO_SET_MODE with PX4's
+custom modes (main AUTO; sub MISSION, LOITER, LAND, TAKEOFF, READY: spider_link.contract; what
+MAVSDK's start_mission sends is (1, 4, 4)), DO_PAUSE_CONTINUE, DO_SET_MISSION_CURRENT,
+SET_MESSAGE_INTERVAL / GET_MESSAGE_INTERVAL / REQUEST_MESSAGE (streams.py),
+REQUEST_AUTOPILOT_CAPABILITIES, GET_HOME_POSITION, and the vehicle's MAV_CMD_USER_1 / USER_2
+(forwarded to the simulator). The deprecated SET_MODE message (older QGroundControl) takes the same
+modes as DO_SET_MODE and is answered by nothing but a STATUSTEXT on refusal.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Callable
+
+from pymavlink.dialects.v20 import common as mavlink
+
+from spider_link.contract import (
+    PX4_MAIN_AUTO, PX4_SUB_LAND, PX4_SUB_LOITER, PX4_SUB_MISSION, PX4_SUB_READY, PX4_SUB_TAKEOFF, WORLD_COMMANDS,
+    px4_mode_of,
+)
+
+from ..commander import FlightStack, Refused, State
+from .health import SimulatorWatch
+from .messages import VehicleMessages
+from .mission import MissionProtocol
+from .outcome import Outcome
+from .streams import Streams
+from .transport import Reply, Transport
+
+CMD_RETRY_WINDOW_S = 3.0     # a re-send within this is the same command
+ARM_MAGIC_FORCE = 21196      # COMPONENT_ARM_DISARM param2: disarm even in flight
+DEFAULT_TAKEOFF_ALT_M = 1.0
+
+
+@dataclass
+class CommandRecord:
+    """The retry cache's entry of a (sender system, component, command)."""
+
+    params: tuple
+    confirmation: int
+    outcome: Outcome
+    heard_s: float
+
+
+def same_params(a: tuple, b: tuple) -> bool:
+    """Equal parameter tuples, NaN equal to NaN (a NaN parameter means 'unset')."""
+    return all((x == y) or (math.isnan(x) and math.isnan(y)) for x, y in zip(a, b))
+
+
+class CommandProtocol:
+    handles = frozenset({"COMMAND_LONG", "COMMAND_INT", "SET_MODE"})
+
+    def __init__(self, stack: FlightStack, transport: Transport, messages: VehicleMessages, streams: Streams,
+                 mission: MissionProtocol, watch: SimulatorWatch, forward_world: Callable[[int, tuple], None]):
+        """forward_world(command, params): sends a USER_1/USER_2 to the simulator; raises ValueError (refused)."""
+        self.stack = stack
+        self.transport = transport
+        self.messages = messages
+        self.streams = streams
+        self.mission = mission
+        self.watch = watch
+        self.forward_world = forward_world
+        self.records: dict[tuple[int, int, int], CommandRecord] = {}
+        self._table: dict[int, Callable[[tuple, Reply, float], Outcome]] = {
+            mavlink.MAV_CMD_COMPONENT_ARM_DISARM: self._arm_disarm,
+            mavlink.MAV_CMD_NAV_TAKEOFF: self._takeoff,
+            mavlink.MAV_CMD_NAV_LAND: self._land,
+            mavlink.MAV_CMD_MISSION_START: self._mission_start,
+            mavlink.MAV_CMD_DO_SET_MODE: lambda p, reply, now: self.set_mode(p),
+            mavlink.MAV_CMD_DO_PAUSE_CONTINUE: self._pause_continue,
+            mavlink.MAV_CMD_DO_SET_MISSION_CURRENT: self._set_mission_current,
+            mavlink.MAV_CMD_SET_MESSAGE_INTERVAL: lambda p, reply, now: streams.set_message_interval(p, reply),
+            mavlink.MAV_CMD_GET_MESSAGE_INTERVAL: lambda p, reply, now: streams.get_message_interval(p, reply),
+            mavlink.MAV_CMD_REQUEST_MESSAGE: lambda p, reply, now: streams.request_message(p, reply),
+            mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: self._send(mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION),
+            mavlink.MAV_CMD_GET_HOME_POSITION: self._send(mavlink.MAVLINK_MSG_ID_HOME_POSITION),
+        }
+        for command in WORLD_COMMANDS:
+            self._table[command] = self._world(command)
+
+    # ---- the protocol ---------------------------------------------------------------------------
+    def handle(self, msg, reply: Reply, now: float) -> None:
+        kind = msg.get_type()
+        if kind == "COMMAND_LONG":
+            self.command(msg.command, (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6,
+                                       msg.param7), msg.confirmation, reply, now)
+        elif kind == "COMMAND_INT":
+            self.command(msg.command, (msg.param1, msg.param2, msg.param3, msg.param4, float(msg.x), float(msg.y),
+                                       msg.z), 0, reply, now)
+        else:
+            self._on_set_mode(msg)
+
+    def tick(self, now: float) -> None:
+        """Forget retry-cache entries older than the retry window."""
+        old = [key for key, rec in self.records.items() if now - rec.heard_s >= CMD_RETRY_WINDOW_S]
+        for key in old:
+            del self.records[key]
+
+    def command(self, command: int, p: tuple, confirmation: int, reply: Reply, now: float) -> Outcome:
+        """Act on a command (once, whatever its retries) and answer it; returns the outcome."""
+        key = (reply.sysid, reply.compid, command)
+        rec = self.records.get(key)
+        if (confirmation > 0 and rec is not None and confirmation >= rec.confirmation
+                and now - rec.heard_s < CMD_RETRY_WINDOW_S and same_params(p, rec.params)):
+            rec.confirmation = confirmation
+            self._ack(command, Outcome(rec.outcome.result), reply)     # a retry: answer again (the reason was
+            return rec.outcome                                         # sent the first time), act once
+        outcome = self._execute(command, p, reply, now)
+        self.records[key] = CommandRecord(tuple(p), confirmation, outcome, now)
+        self._ack(command, outcome, reply)
+        return outcome
+
+    def _execute(self, command: int, p: tuple, reply: Reply, now: float) -> Outcome:
+        handler = self._table.get(command)
+        if handler is None:
+            return Outcome(mavlink.MAV_RESULT_UNSUPPORTED)
+        try:
+            return handler(p, reply, now)
+        except Refused as exc:
+            return Outcome.of_refusal(exc)
+        except ValueError as exc:
+            return Outcome(mavlink.MAV_RESULT_DENIED, f"command {command} refused: {exc}")
+
+    def _ack(self, command: int, outcome: Outcome, reply: Reply) -> None:
+        if outcome.text:
+            severity = mavlink.MAV_SEVERITY_INFO if outcome.result == mavlink.MAV_RESULT_ACCEPTED \
+                else mavlink.MAV_SEVERITY_WARNING
+            self.transport.statustext(outcome.text, severity)
+        reply(self.transport.mav.command_ack_encode(command, outcome.result, 0, 0, reply.sysid, reply.compid))
+
+    # ---- the commands ---------------------------------------------------------------------------
+    def _arm_disarm(self, p, reply: Reply, now: float) -> Outcome:
+        st = self.stack
+        if p[0] == 1:
+            problem = self.watch.arming_problem(st.measurement is not None, now)
+            if problem is not None and st.state == State.DISARMED:
+                raise Refused(problem, "temporarily_rejected")
+            st.arm()
+        elif p[0] == 0:
+            st.disarm(force=int(p[1]) == ARM_MAGIC_FORCE)
+        else:
+            raise Refused(f"arm/disarm refused: param1 {p[0]!r} is neither 1 (arm) nor 0 (disarm)", "denied")
+        return Outcome.ACCEPTED
+
+    def _takeoff(self, p, reply: Reply, now: float) -> Outcome:
+        self.stack.takeoff(p[6] if math.isfinite(p[6]) and p[6] > 0 else DEFAULT_TAKEOFF_ALT_M)
+        return Outcome.ACCEPTED
+
+    def _land(self, p, reply: Reply, now: float) -> Outcome:
+        self.stack.land()
+        return Outcome.ACCEPTED
+
+    def _mission_start(self, p, reply: Reply, now: float) -> Outcome:
+        if not math.isfinite(p[0]) or p[0] != int(p[0]):
+            raise Refused(f"mission start refused: first item {p[0]!r} is not an item number", "denied")
+        self.stack.start_mission(int(p[0]))
+        return Outcome.ACCEPTED
+
+    def _pause_continue(self, p, reply: Reply, now: float) -> Outcome:
+        st = self.stack
+        if p[0] == 0:
+            st.hold()
+        elif p[0] == 1:
+            if st.state != State.MISSION:
+                st.start_mission()
+        else:
+            raise Refused(f"pause/continue refused: param1 {p[0]!r} is neither 0 nor 1", "denied")
+        return Outcome.ACCEPTED
+
+    def _set_mission_current(self, p, reply: Reply, now: float) -> Outcome:
+        if p[0] != -1:
+            if not math.isfinite(p[0]) or p[0] != int(p[0]):
+                raise Refused(f"set current item refused: {p[0]!r} is not an item number", "denied")
+            self.mission.set_current(int(p[0]))
+        return Outcome.ACCEPTED
+
+    def _send(self, msg_id: int) -> Callable[[tuple, Reply, float], Outcome]:
+        """A command answered with one message to the requester (and ACCEPTED)."""
+        def handler(p, reply: Reply, now: float) -> Outcome:
+            reply(self.messages.build(msg_id))
+            return Outcome.ACCEPTED
+        return handler
+
+    def _world(self, command: int) -> Callable[[tuple, Reply, float], Outcome]:
+        """USER_1 / USER_2: forwarded to the simulator (forward_world validates first and raises ValueError)."""
+        def handler(p, reply: Reply, now: float) -> Outcome:
+            self.forward_world(command, tuple(p[:4]))
+            return Outcome.ACCEPTED
+        return handler
+
+    def set_mode(self, p) -> Outcome:
+        """DO_SET_MODE with PX4's custom modes: param1 base mode (custom mode flag), param2 main, param3 sub mode."""
+        st = self.stack
+        base, main, sub = p[0], p[1], p[2]
+        if not all(math.isfinite(v) for v in (base, main, sub)):
+            raise Refused("set mode refused: NaN mode numbers", "denied")
+        if not int(base) & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED or int(main) != PX4_MAIN_AUTO:
+            return Outcome(mavlink.MAV_RESULT_UNSUPPORTED,
+                           f"mode {int(base)}/{int(main)}/{int(sub)} unsupported: only PX4 AUTO (custom 4) sub modes")
+        sub = int(sub)
+        if sub == PX4_SUB_MISSION:
+            if st.state != State.MISSION:
+                st.start_mission()
+        elif sub == PX4_SUB_LOITER:
+            st.hold()
+        elif sub == PX4_SUB_LAND:
+            st.land()
+        elif sub == PX4_SUB_TAKEOFF:
+            if st.state in (State.DISARMED, State.ARMED):
+                st.takeoff(DEFAULT_TAKEOFF_ALT_M)
+        elif sub == PX4_SUB_READY:
+            if st.state not in (State.DISARMED, State.ARMED):
+                raise Refused("mode READY refused: only on the ground", "failed")
+        else:
+            return Outcome(mavlink.MAV_RESULT_UNSUPPORTED, f"PX4 AUTO sub mode {sub} unsupported")
+        return Outcome.ACCEPTED
+
+    def _on_set_mode(self, msg) -> None:
+        """The deprecated SET_MODE message: the same modes as DO_SET_MODE, no ACK; a refusal is a STATUSTEXT."""
+        main, sub = px4_mode_of(msg.custom_mode)
+        try:
+            outcome = self.set_mode((msg.base_mode, main, sub))
+        except Refused as exc:
+            outcome = Outcome(mavlink.MAV_RESULT_FAILED, str(exc))
+        if outcome.text:
+            self.transport.statustext(outcome.text, mavlink.MAV_SEVERITY_WARNING)

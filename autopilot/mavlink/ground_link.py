@@ -1,0 +1,155 @@
+"""The vehicle's MAVLink link to ground stations and API clients (DESIGN.md "Links", after PX4 SITL).
+
+A thin module that owns the sockets and talks only through the protocols:
+
+    transport.py  UDP endpoints, peers, framing, outboxes          (no protocol)
+    streams.py    message intervals, data streams, idle heartbeat  (sim-time rates)
+    commands.py   COMMAND_LONG / COMMAND_INT, retry cache, SET_MODE
+    params.py     PARAM_REQUEST_LIST / READ / SET
+    mission.py    upload, download, clear, current item, plan ids
+    messages.py   the telemetry messages, built from the flight stack
+
+Each protocol has `handle(msg, reply, now)`; those with timers have `tick(now)`; `now` comes from
+the injected clock (time.monotonic in the process), so their timeouts and retries are unit-tested
+with a fake clock (tests/unit/test_mavlink_protocols.py). Messages are dispatched from a table of
+message type -> protocol built from each protocol's `handles`. Only messages addressed to this
+vehicle (target_system 0 or ours, target_component 0 or ours) reach a protocol; a ground station's
+HEARTBEAT makes it a peer and is not acted on. One bad message never takes the vehicle down: it is
+counted and logged. STATUSTEXT (refusals and their reasons, arming, mission events) goes to every
+endpoint. Times on this link are sim time: time_boot_ms = sim time and the streams run at sim-time
+rates; protocol timeouts (mission upload) are wall-clock time, as the ground station's are.
+
+SPIDER_GCS_DEBUG=1 in the environment logs every message received (but HEARTBEAT) to stderr.
+"""
+from __future__ import annotations
+
+import os
+import sys
+import time
+from typing import Callable
+
+from pymavlink.dialects.v20 import common as mavlink
+
+from spider_link.contract import LOOPBACK, instance_ports, system_id
+
+from ..commander import FlightStack
+from .commands import CommandProtocol
+from .health import SimulatorWatch
+from .messages import VehicleMessages
+from .mission import MissionProtocol
+from .params import ParamProtocol
+from .streams import Streams
+from .transport import Reply, Transport
+
+_DEBUG = bool(os.environ.get("SPIDER_GCS_DEBUG"))
+
+
+def _stderr_log(text: str) -> None:
+    print(f"spider-autopilot: {text}", file=sys.stderr, flush=True)
+
+
+class GroundLink:
+    def __init__(self, stack: FlightStack, instance: int, forward_world: Callable[[int, tuple], None],
+                 gcs_port: int | None = None, api_port: int | None = None, gcs_remote: int | None = None,
+                 api_remote: int | None = None, host: str = LOOPBACK, log: Callable[[str], None] | None = None,
+                 clock: Callable[[], float] = time.monotonic, transport_class: type[Transport] = Transport):
+        """forward_world(command, params) sends a USER_1/USER_2 to the simulator (raises ValueError if refused).
+        clock: seconds, monotonic; transport_class: Transport, or a subclass without sockets (tests)."""
+        ports = instance_ports(instance)
+        self.stack = stack
+        self.sysid = system_id(instance)
+        self.compid = mavlink.MAV_COMP_ID_AUTOPILOT1
+        self.clock = clock
+        self.log = log or _stderr_log
+        self.forward_world = forward_world
+        self.transport = transport_class(self.sysid, self.compid, [
+            ("gcs", (host, gcs_port or ports.gcs_local), (host, gcs_remote or ports.gcs_remote)),
+            ("api", (host, api_port or ports.api_local), (host, api_remote or ports.api)),
+        ], clock, self.log)
+        self.watch = SimulatorWatch()
+        self.mission = MissionProtocol(stack, self.transport, self.log)
+        self.messages = VehicleMessages(stack, self.transport.mav, self.mission, self.watch, clock)
+        self.streams = Streams(self.transport, self.messages)
+        self.params = ParamProtocol(stack, self.transport)
+        self.commands = CommandProtocol(stack, self.transport, self.messages, self.streams, self.mission, self.watch,
+                                        forward_world)
+        self._timed = (self.mission, self.params, self.commands)
+        self._dispatch = {kind: proto for proto in (self.streams, self.commands, self.params, self.mission)
+                          for kind in proto.handles}
+
+    @property
+    def bad_frames(self) -> int:
+        return self.transport.bad_frames
+
+    def sockets(self):
+        return self.transport.sockets()
+
+    def statustext(self, text: str, severity: int = mavlink.MAV_SEVERITY_INFO) -> None:
+        self.transport.statustext(text, severity)
+
+    # ---- the control-step hook and idle time ----------------------------------------------------
+    def on_sim_step(self) -> None:
+        """After each control step: the commander's events, the streams due at this sim time, the timers."""
+        now = self.clock()
+        self.watch.stepped(now)
+        if self.stack.events:
+            for ev in self.stack.drain_events():
+                self._on_event(ev)
+        self.streams.step(self.stack.time_us, now)
+        self.transport.flush_if_old(now)
+        self._tick(now)
+
+    def on_idle(self) -> None:
+        """Without a running simulation: the 1 Hz heartbeat (wall clock), the timers."""
+        now = self.clock()
+        self.streams.idle(now)
+        self.transport.flush()
+        self._tick(now)
+
+    def _tick(self, now: float) -> None:
+        for proto in self._timed:
+            proto.tick(now)
+
+    def _on_event(self, ev) -> None:
+        if ev.kind == "reached":
+            self.transport.broadcast(self.transport.mav.mission_item_reached_encode(ev.value))
+            if ev.value == len(self.stack.mission) - 1:
+                self.statustext("mission complete")
+        elif ev.kind == "mission_current":
+            self.transport.broadcast(self.mission.current_message())
+        elif ev.kind == "world":
+            try:
+                self.forward_world(ev.value.command, ev.value.params)
+            except ValueError as exc:
+                self.statustext(f"mission world command refused: {exc}", mavlink.MAV_SEVERITY_WARNING)
+        elif ev.kind == "state":
+            self.transport.broadcast(self.messages.heartbeat())
+        elif ev.kind == "armed":
+            self.statustext("armed" if ev.value else "disarmed")
+
+    # ---- receiving ------------------------------------------------------------------------------
+    def poll(self) -> None:
+        """Act on every message waiting, then run the timers."""
+        for msg, reply in self.transport.receive():
+            try:
+                self.dispatch(msg, reply)
+            except Exception as exc:     # one bad message must never take the vehicle down
+                self.transport.bad(f"{msg.get_type()} from {reply.addr} rejected: {exc!r}")
+        self._tick(self.clock())
+
+    def dispatch(self, msg, reply: Reply) -> None:
+        kind = msg.get_type()
+        if _DEBUG and kind != "HEARTBEAT":
+            self.log(f"rx {reply.endpoint.name} {reply.addr}: {msg}")
+        proto = self._dispatch.get(kind)
+        if proto is None or not self._addressed_to_us(msg):
+            return
+        proto.handle(msg, reply, self.clock())
+
+    def _addressed_to_us(self, msg) -> bool:
+        ts = getattr(msg, "target_system", 0)
+        tc = getattr(msg, "target_component", 0)
+        return ts in (0, self.sysid) and tc in (0, self.compid)
+
+    def close(self) -> None:
+        self.transport.close()

@@ -1,0 +1,23 @@
+"""Is the simulator alive? The link-level health the arming check and SYS_STATUS report."""
+from __future__ import annotations
+
+HIL_SILENT_S = 2.0           # sensor frames must have arrived this recently (wall clock) to arm
+
+
+class SimulatorWatch:
+    """When the last control step ran (each one follows a sensor frame from the simulator)."""
+
+    def __init__(self):
+        self.last_step_s: float | None = None
+
+    def stepped(self, now: float) -> None:
+        self.last_step_s = now
+
+    def silent(self, now: float) -> bool:
+        return self.last_step_s is None or now - self.last_step_s > HIL_SILENT_S
+
+    def arming_problem(self, has_measurement: bool, now: float) -> str | None:
+        """The link-level arming check (the commander checks sensor data and being on the ground)."""
+        if has_measurement and self.silent(now):
+            return f"arming refused: no sensor frame from the simulator for {HIL_SILENT_S:g} s"
+        return None

@@ -1,0 +1,154 @@
+"""The vehicle's telemetry messages, built from the flight stack's state (no I/O).
+
+HEARTBEAT: MAV_TYPE_QUADROTOR, MAV_AUTOPILOT_PX4, PX4 custom modes (commander.px4_custom_mode),
+system_status BOOT until sensor data arrive, STANDBY on the ground, ACTIVE in flight. Times are sim
+time: time_boot_ms = the flight stack's sim time. GLOBAL_POSITION_INT and HOME_POSITION place the
+local origin at HOME_*. AUTOPILOT_VERSION claims exactly what is implemented: MISSION_FLOAT,
+MISSION_INT, COMMAND_INT, PARAM_ENCODE_BYTEWISE, MAVLINK2; flight_sw_version = the package version
+(major.minor.patch, type dev).
+"""
+from __future__ import annotations
+
+import math
+from typing import Callable
+
+from pymavlink.dialects.v20 import common as mavlink
+
+from ..commander import FlightStack, State, px4_custom_mode
+from ..mission_item import MAV_FRAME_LOCAL_NED
+from .health import SimulatorWatch
+from .transport import Fast
+
+HOME_LAT_DEG = 13.7299       # KMITL, Bangkok (the paper's lab): local origin of GLOBAL_POSITION_INT
+HOME_LON_DEG = 100.7782
+HOME_ALT_M = 0.0
+EARTH_RADIUS_M = 6378137.0
+# POSITION_TARGET_LOCAL_NED type_mask: position and yaw given; velocity, acceleration, yaw rate ignored
+_POSITION_AND_YAW = 0b0000_1001_1111_1000
+_SENSORS = (mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL |
+            mavlink.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE |
+            mavlink.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION |
+            mavlink.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL |
+            mavlink.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL |
+            mavlink.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS | mavlink.MAV_SYS_STATUS_PREARM_CHECK)
+_CAPABILITIES = (mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT |
+                 mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE |
+                 mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2)
+
+
+def package_version() -> tuple[int, int, int]:
+    try:
+        from importlib.metadata import version
+        parts = [int(p) for p in version("rolling-spider-sitl").split(".")[:3]]
+    except Exception:      # not installed (run from a checkout)
+        parts = [0, 1, 0]
+    return tuple((parts + [0, 0, 0])[:3])
+
+
+def local_to_global(north_m: float, east_m: float) -> tuple[float, float]:
+    """Latitude and longitude [deg] of a local NED position (flat earth around HOME)."""
+    lat = HOME_LAT_DEG + math.degrees(north_m / EARTH_RADIUS_M)
+    lon = HOME_LON_DEG + math.degrees(east_m / (EARTH_RADIUS_M * math.cos(math.radians(HOME_LAT_DEG))))
+    return lat, lon
+
+
+def landed_state(state: State) -> int:
+    """EXTENDED_SYS_STATE.landed_state of a commander state."""
+    if state in (State.DISARMED, State.ARMED):
+        return mavlink.MAV_LANDED_STATE_ON_GROUND
+    if state == State.TAKEOFF:
+        return mavlink.MAV_LANDED_STATE_TAKEOFF
+    if state == State.LAND:
+        return mavlink.MAV_LANDED_STATE_LANDING
+    return mavlink.MAV_LANDED_STATE_IN_AIR
+
+
+class VehicleMessages:
+    """`build(msg_id)`: the message as it is now, or None when it needs sensor data not yet there."""
+
+    def __init__(self, stack: FlightStack, mav, mission, watch: SimulatorWatch, clock: Callable[[], float]):
+        """mission: the mission protocol (it owns MISSION_CURRENT and the plan id)."""
+        self.stack = stack
+        self.mav = mav
+        self.mission = mission
+        self.watch = watch
+        self.clock = clock
+        self._version = package_version()
+        self._builders = {
+            mavlink.MAVLINK_MSG_ID_HEARTBEAT: self.heartbeat,
+            mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION: self.autopilot_version,
+            mavlink.MAVLINK_MSG_ID_MISSION_CURRENT: mission.current_message,
+            mavlink.MAVLINK_MSG_ID_SYSTEM_TIME: lambda: self.mav.system_time_encode(0, self.stack.time_us // 1000),
+            mavlink.MAVLINK_MSG_ID_HOME_POSITION: self.home_position,
+            mavlink.MAVLINK_MSG_ID_SYS_STATUS: self.sys_status,
+        }
+        # these need a measurement
+        self._measured = {
+            mavlink.MAVLINK_MSG_ID_ATTITUDE: self._attitude,
+            mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: self._local_position,
+            mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED: self._position_target,
+            mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: self._global_position,
+            mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: self._extended_sys_state,
+        }
+
+    def build(self, msg_id: int):
+        builder = self._builders.get(msg_id)
+        if builder is not None:
+            return builder()
+        m = self.stack.measurement
+        builder = self._measured.get(msg_id)
+        if m is None or builder is None:
+            return None
+        return builder(m, self.stack.time_us // 1000)
+
+    def heartbeat(self):
+        st = self.stack
+        armed = st.state != State.DISARMED
+        base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink.MAV_MODE_FLAG_AUTO_ENABLED | \
+            (mavlink.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0)
+        if st.measurement is None:
+            status = mavlink.MAV_STATE_BOOT
+        elif st.state in (State.DISARMED, State.ARMED):
+            status = mavlink.MAV_STATE_STANDBY
+        else:
+            status = mavlink.MAV_STATE_ACTIVE
+        return self.mav.heartbeat_encode(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, base,
+                                         px4_custom_mode(st.state), status)
+
+    def autopilot_version(self):
+        major, minor, patch = self._version
+        sw = (major << 24) | (minor << 16) | (patch << 8) | mavlink.FIRMWARE_VERSION_TYPE_DEV
+        return self.mav.autopilot_version_encode(_CAPABILITIES, sw, 0, 0, 0, bytes(8), bytes(8), bytes(8), 0, 0,
+                                                 self.mav.srcSystem)
+
+    def home_position(self):
+        return self.mav.home_position_encode(int(HOME_LAT_DEG * 1e7), int(HOME_LON_DEG * 1e7), int(HOME_ALT_M * 1000),
+                                             0, 0, 0, [1, 0, 0, 0], 0, 0, 0)
+
+    def sys_status(self):
+        healthy = self.stack.measurement is not None and not self.watch.silent(self.clock())
+        health = _SENSORS if healthy else 0
+        return self.mav.sys_status_encode(_SENSORS, _SENSORS, health, 0, 0, -1, -1, 0, 0, 0, 0, 0, 0)
+
+    @staticmethod
+    def _attitude(m, t_ms: int):
+        return Fast(mavlink.MAVLink_attitude_message, (t_ms, m[6], m[7], m[8], m[9], m[10], m[11]))
+
+    @staticmethod
+    def _local_position(m, t_ms: int):
+        return Fast(mavlink.MAVLink_local_position_ned_message, (t_ms, m[0], m[1], m[2], m[3], m[4], m[5]))
+
+    def _position_target(self, m, t_ms: int):
+        r = self.stack.reference
+        return Fast(mavlink.MAVLink_position_target_local_ned_message,
+                    (t_ms, MAV_FRAME_LOCAL_NED, _POSITION_AND_YAW, r[0], r[1], -r[2], 0, 0, 0, 0, 0, 0, r[3], 0))
+
+    def _global_position(self, m, t_ms: int):
+        lat, lon = local_to_global(m[0], m[1])
+        return self.mav.global_position_int_encode(t_ms, int(lat * 1e7), int(lon * 1e7),
+                                                   int((HOME_ALT_M - m[2]) * 1000), int(-m[2] * 1000),
+                                                   int(m[3] * 100), int(m[4] * 100), int(m[5] * 100),
+                                                   int((math.degrees(m[8]) % 360) * 100))
+
+    def _extended_sys_state(self, m, t_ms: int):
+        return self.mav.extended_sys_state_encode(mavlink.MAV_VTOL_STATE_UNDEFINED, landed_state(self.stack.state))

@@ -1,0 +1,357 @@
+"""The mission protocol (mavlink.io "Mission Protocol"): upload, download, clear, current item.
+
+Upload (MISSION_COUNT, then MISSION_REQUEST_INT per item, MISSION_ACK) is atomic: the items collect
+aside and replace the stored mission only when the last one has arrived and been validated
+("Upload a Mission to the Vehicle": "A new mission should be fully uploaded and accepted before the
+old mission is replaced"). States: IDLE -> UPLOADING (a MISSION_COUNT) -> IDLE (the last item
+stored, an error, a cancel or a timeout). Requests are addressed to the uploader's system and
+component. An item out of order or a duplicate is dropped and the expected one re-requested. The
+legacy MISSION_ITEM is accepted in answer to a request, and from then on the upload asks with the
+legacy MISSION_REQUEST (MAVProxy with wp_use_mission_int 0 works this way; MAVSDK refuses
+MISSION_REQUEST, so the vehicle never starts with it).
+
+Timeouts and retries ("Timeouts and Retries": default 1500 ms, mission items 250 ms, at most 5
+retries), run by `tick(now)`: an item request is re-sent after ITEM_TIMEOUT_S without the item, at
+most ITEM_RETRIES times; the upload is then cancelled with MISSION_ACK OPERATION_CANCELLED and the
+old mission kept. 250 ms x (1 + 5) = 1.5 s, the default timeout, from the last item heard to the
+cancel. A MISSION_ACK error from the uploader during an upload cancels it ("Canceling
+Operations"): back to idle, old mission kept. (An ACCEPTED MISSION_ACK ends a download and leaves
+an upload alone.)
+
+MISSION_ACK results ("Errors/Completion"): ACCEPTED; NO_SPACE for a count above MISSION_CAPACITY;
+UNSUPPORTED for an unsupported command or for the geofence and rally mission types (this vehicle
+has neither, and AUTOPILOT_VERSION does not claim MISSION_FENCE/MISSION_RALLY); UNSUPPORTED_FRAME;
+INVALID_PARAM1..7 for a NaN or out-of-range param1..4, x, y, z (mission_item.validate_item);
+INVALID_SEQUENCE for an item seq beyond the announced count (and for a download request of a seq
+that does not exist); DENIED for an upload or clear while the mission runs, or an upload while
+another ground station's upload is in progress; OPERATION_CANCELLED for a timed-out upload; ERROR
+for an item that arrives when no upload is in progress (the last item of a finished upload is
+answered with its ACK again, in case that ACK was lost).
+
+Download: MISSION_REQUEST_LIST -> MISSION_COUNT, then MISSION_ITEM_INT per MISSION_REQUEST_INT and
+MISSION_ITEM per legacy MISSION_REQUEST (float x/y: a MAVProxy user's local-frame mission comes
+back unscaled); `current` marks the vehicle's current item. Clear: MISSION_CLEAR_ALL or a count of
+0, answered ACCEPTED. Current item: MISSION_SET_CURRENT and MAV_CMD_DO_SET_MISSION_CURRENT, success
+broadcast as MISSION_CURRENT, failure as STATUSTEXT ("Set Current Mission Item"). Progress:
+MISSION_ITEM_REACHED and MISSION_CURRENT broadcast when they change ("Monitor Mission Progress").
+Local-frame x/y in MISSION_ITEM_INT are metres x 1e4 ("Frames & Positional Information"),
+MAV_FRAME_MISSION x/y unscaled.
+
+Plan ids ("Detecting Mission/Plan Changes"): pymavlink's common dialect here (2.4.50) has no
+MISSION_CURRENT.mission_id, MISSION_ACK.opaque_id nor MISSION_COUNT.opaque_id, so the vehicle
+appends them itself as MAVLink 2 extension bytes after the fields the dialect knows (extensions do
+not change the CRC extra): clients with a newer dialect (QGroundControl, MAVSDK, newer pymavlink)
+read them; older ones ignore them. The id changes with every accepted upload (CRC-32 of an upload
+counter and the items, never 0) and is 0 with no mission.
+"""
+from __future__ import annotations
+
+import enum
+import math
+import struct
+import zlib
+from dataclasses import dataclass, field
+from typing import Callable
+
+from pymavlink.dialects.v20 import common as mavlink
+
+from ..commander import FlightStack, Refused, State
+from ..mission_item import MAV_FRAME_MISSION, MissionItem, MissionItemError, validate_item
+from .transport import Extended, Reply, Transport
+
+MISSION_CAPACITY = 512       # items; MISSION_COUNT above it is answered MAV_MISSION_NO_SPACE
+ITEM_TIMEOUT_S = 0.25        # re-request an item after this ...
+ITEM_RETRIES = 5             # ... at most this many times, then cancel the upload
+LOCAL_FRAMES = frozenset({mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_LOCAL_OFFSET_NED,
+                          mavlink.MAV_FRAME_LOCAL_ENU, mavlink.MAV_FRAME_LOCAL_FRD, mavlink.MAV_FRAME_LOCAL_FLU})
+LOCAL_XY_SCALE = 1e4         # MISSION_ITEM_INT x, y of local frames: metres x 1e4
+
+
+class MissionState(enum.Enum):
+    IDLE = "idle"
+    UPLOADING = "uploading"
+
+
+@dataclass
+class Upload:
+    """An upload in progress: the old mission stays active until every item has arrived."""
+
+    reply: Reply                 # the uploader
+    count: int
+    items: list = field(default_factory=list)
+    last_request_s: float = 0.0
+    retries: int = 0
+    use_int: bool = True         # ask with MISSION_REQUEST_INT (False after a legacy MISSION_ITEM)
+
+
+@dataclass(frozen=True)
+class FinishedUpload:
+    """The last upload that ended with an ACK: its last item is answered with that ACK again."""
+
+    reply: Reply
+    count: int
+    result: int
+
+
+def mission_result_name(result: int) -> str:
+    entry = mavlink.enums["MAV_MISSION_RESULT"].get(result)
+    return entry.name if entry else str(result)
+
+
+def _to_int(v: float, scale: float) -> int:
+    """MISSION_ITEM_INT x, y: local frames in metres * 1e4, others unscaled; NaN has no int: 0."""
+    return 0 if not math.isfinite(v) else int(round(v * scale))
+
+
+def plan_id(upload_number: int, items: list[MissionItem]) -> int:
+    """The mission id of an accepted upload: CRC-32 of the upload counter and the items, never 0."""
+    key = repr([(it.seq, it.frame, it.command, it.autocontinue, it.param1, it.param2, it.param3, it.param4,
+                 it.x, it.y, it.z) for it in items])
+    return zlib.crc32(f"{upload_number}:{key}".encode()) or 1
+
+
+class MissionProtocol:
+    handles = frozenset({"MISSION_COUNT", "MISSION_ITEM_INT", "MISSION_ITEM", "MISSION_CLEAR_ALL",
+                         "MISSION_REQUEST_LIST", "MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK",
+                         "MISSION_SET_CURRENT"})
+
+    def __init__(self, stack: FlightStack, transport: Transport, log: Callable[[str], None]):
+        self.stack = stack
+        self.transport = transport
+        self.mav = transport.mav
+        self.log = log
+        self.upload: Upload | None = None
+        self.finished: FinishedUpload | None = None
+        self.mission_id = 0
+        self._uploads = 0
+        self._handlers = {
+            "MISSION_COUNT": self._on_count, "MISSION_ITEM_INT": self._on_item_int, "MISSION_ITEM": self._on_item,
+            "MISSION_CLEAR_ALL": self._on_clear_all, "MISSION_REQUEST_LIST": self._on_request_list,
+            "MISSION_REQUEST_INT": self._on_request_int, "MISSION_REQUEST": self._on_request,
+            "MISSION_ACK": self._on_ack, "MISSION_SET_CURRENT": self._on_set_current,
+        }
+
+    @property
+    def state(self) -> MissionState:
+        return MissionState.IDLE if self.upload is None else MissionState.UPLOADING
+
+    def handle(self, msg, reply: Reply, now: float) -> None:
+        self._handlers[msg.get_type()](msg, reply, now)
+
+    def tick(self, now: float) -> None:
+        """The upload's item timeout: re-request, or cancel after ITEM_RETRIES."""
+        up = self.upload
+        if up is None or now - up.last_request_s < ITEM_TIMEOUT_S:
+            return
+        if up.retries >= ITEM_RETRIES:
+            self.upload = None
+            self.finished = None
+            self.log(f"mission upload timed out at item {len(up.items)}; the old mission is kept")
+            self._warn("mission upload timed out; old mission kept")
+            self._ack(up.reply, mavlink.MAV_MISSION_OPERATION_CANCELLED)
+            return
+        up.retries += 1
+        self._request_next(now)
+
+    # ---- what the other protocols and the streams need ------------------------------------------
+    def current_seq(self) -> int:
+        st = self.stack
+        ex = st.mission_executor
+        if ex is not None and ex.finished:
+            return len(st.mission)                    # past the last item: seq == total
+        if ex is not None and st.state == State.MISSION:
+            return ex.current_seq
+        return st.current_item
+
+    def current_message(self) -> Extended:
+        """MISSION_CURRENT with the plan ids appended as extension bytes (mission_id, fence_id 0, rally 0)."""
+        st = self.stack
+        ex = st.mission_executor
+        total = len(st.mission)
+        if not total:
+            state = mavlink.MISSION_STATE_NO_MISSION
+        elif ex is None:
+            state = mavlink.MISSION_STATE_NOT_STARTED
+        elif ex.finished:
+            state = mavlink.MISSION_STATE_COMPLETE
+        elif st.state == State.MISSION:
+            state = mavlink.MISSION_STATE_ACTIVE
+        else:
+            state = mavlink.MISSION_STATE_PAUSED
+        mode = 1 if st.state == State.MISSION else 2
+        msg = self.mav.mission_current_encode(self.current_seq() if total else 0, total if total else 0xFFFF,
+                                              state, mode)
+        return Extended(msg, struct.pack("<III", self.mission_id, 0, 0))
+
+    def broadcast_current(self) -> None:
+        self.transport.broadcast(self.current_message(), now=True)
+
+    def set_current(self, seq: int) -> None:
+        """MISSION_SET_CURRENT / DO_SET_MISSION_CURRENT; raises Refused."""
+        self.stack.set_current_item(seq)
+        self.broadcast_current()
+
+    # ---- upload ---------------------------------------------------------------------------------
+    def _warn(self, text: str) -> None:
+        self.transport.statustext(text, mavlink.MAV_SEVERITY_WARNING)
+
+    def _ack(self, reply: Reply, result: int, mission_type: int = 0, opaque_id: int = 0) -> None:
+        ack = self.mav.mission_ack_encode(reply.sysid, reply.compid, result, mission_type)
+        reply(Extended(ack, struct.pack("<I", opaque_id)))
+
+    def _on_count(self, msg, reply: Reply, now: float) -> None:
+        up = self.upload
+        if up is not None and not up.reply.same_peer(reply):
+            self._warn("mission upload refused: another upload is in progress")
+            self._ack(reply, mavlink.MAV_MISSION_DENIED, msg.mission_type)
+            return
+        self.upload = None                               # a new count from the uploader restarts its upload
+        if msg.mission_type != mavlink.MAV_MISSION_TYPE_MISSION:
+            self._warn(f"mission type {msg.mission_type} unsupported (no geofence, no rally points)")
+            self._ack(reply, mavlink.MAV_MISSION_UNSUPPORTED, msg.mission_type)
+            return
+        if msg.count > MISSION_CAPACITY:
+            self._warn(f"mission upload refused: {msg.count} items, capacity {MISSION_CAPACITY}")
+            self._ack(reply, mavlink.MAV_MISSION_NO_SPACE)
+            return
+        if self.stack.state == State.MISSION:
+            self._warn("mission upload refused while the mission is running")
+            self._ack(reply, mavlink.MAV_MISSION_DENIED)
+            return
+        if msg.count == 0:
+            self._replace_mission([], reply)
+            return
+        self.upload = Upload(reply, msg.count)
+        self._request_next(now)
+
+    def _request_next(self, now: float) -> None:
+        up = self.upload
+        seq = len(up.items)
+        sysid, compid = up.reply.sysid, up.reply.compid
+        req = self.mav.mission_request_int_encode(sysid, compid, seq, 0) if up.use_int else \
+            self.mav.mission_request_encode(sysid, compid, seq, 0)
+        up.reply(req)
+        up.last_request_s = now
+
+    def _on_item_int(self, msg, reply: Reply, now: float) -> None:
+        scale = 1.0 / LOCAL_XY_SCALE if msg.frame in LOCAL_FRAMES else 1.0
+        self._item(msg, reply, now, msg.x * scale, msg.y * scale, True)
+
+    def _on_item(self, msg, reply: Reply, now: float) -> None:
+        self._item(msg, reply, now, msg.x, msg.y, False)
+
+    def _item(self, msg, reply: Reply, now: float, x: float, y: float, is_int: bool) -> None:
+        up = self.upload
+        if up is None or not up.reply.same_peer(reply):
+            last = self.finished
+            if last is not None and last.reply.same_peer(reply) and msg.seq == last.count - 1:
+                self._ack(reply, last.result, opaque_id=self.mission_id)      # our ACK was lost
+            elif up is None or (up.reply.sysid, up.reply.compid) != (reply.sysid, reply.compid):
+                self._ack(reply, mavlink.MAV_MISSION_ERROR, getattr(msg, "mission_type", 0))
+            return
+        if getattr(msg, "mission_type", 0) != mavlink.MAV_MISSION_TYPE_MISSION:
+            self.upload = None
+            self._ack(reply, mavlink.MAV_MISSION_UNSUPPORTED, msg.mission_type)
+            return
+        if not is_int:
+            up.use_int = False
+        if msg.seq >= up.count:
+            self.upload = None
+            self._warn(f"mission item {msg.seq} beyond the announced count {up.count}")
+            self._ack(reply, mavlink.MAV_MISSION_INVALID_SEQUENCE)
+            return
+        if msg.seq != len(up.items):
+            self._request_next(now)                    # out of order or duplicate: dropped, ask again
+            return
+        if msg.frame == MAV_FRAME_MISSION and is_int:
+            x, y = float(msg.x), float(msg.y)
+        item = MissionItem(msg.seq, msg.frame, msg.command, msg.current, msg.autocontinue, msg.param1, msg.param2,
+                           msg.param3, msg.param4, float(x), float(y), float(msg.z))
+        try:
+            validate_item(item)
+        except MissionItemError as exc:
+            self.upload = None
+            self._warn(f"mission item {msg.seq} rejected: {exc}")
+            self._ack(reply, exc.mav_result)
+            return
+        up.items.append(item)
+        up.retries = 0
+        if len(up.items) < up.count:
+            self._request_next(now)
+        else:
+            self.upload = None
+            self._replace_mission(up.items, reply)
+
+    def _replace_mission(self, items: list[MissionItem], reply: Reply) -> None:
+        try:
+            self.stack.set_mission(items)
+        except Refused as exc:
+            self._warn(str(exc))
+            self._ack(reply, mavlink.MAV_MISSION_DENIED)
+            self.finished = FinishedUpload(reply, len(items), mavlink.MAV_MISSION_DENIED)
+            return
+        self._uploads += 1
+        self.mission_id = plan_id(self._uploads, items) if items else 0
+        self._ack(reply, mavlink.MAV_MISSION_ACCEPTED, opaque_id=self.mission_id)
+        self.finished = FinishedUpload(reply, len(items), mavlink.MAV_MISSION_ACCEPTED)
+        self.transport.statustext(f"mission of {len(items)} items accepted" if items else "mission cleared")
+        self.broadcast_current()
+
+    def _on_ack(self, msg, reply: Reply, now: float) -> None:
+        """The end of a download (ACCEPTED); during an upload, an error from the uploader cancels it."""
+        up = self.upload
+        if up is not None and msg.type != mavlink.MAV_MISSION_ACCEPTED and up.reply.same_peer(reply):
+            self.upload = None
+            self.log(f"mission upload cancelled by the ground station at item {len(up.items)} "
+                     f"({mission_result_name(msg.type)}); the old mission is kept")
+            self._warn("mission upload cancelled; old mission kept")
+
+    # ---- clear, download, current item ----------------------------------------------------------
+    def _on_clear_all(self, msg, reply: Reply, now: float) -> None:
+        if msg.mission_type not in (mavlink.MAV_MISSION_TYPE_MISSION, mavlink.MAV_MISSION_TYPE_ALL):
+            self._ack(reply, mavlink.MAV_MISSION_UNSUPPORTED, msg.mission_type)
+            return
+        if self.stack.state == State.MISSION:
+            self._warn("mission clear refused while the mission is running")
+            self._ack(reply, mavlink.MAV_MISSION_DENIED, msg.mission_type)
+            return
+        self._replace_mission([], reply)
+
+    def _on_request_list(self, msg, reply: Reply, now: float) -> None:
+        if msg.mission_type != mavlink.MAV_MISSION_TYPE_MISSION:
+            self._ack(reply, mavlink.MAV_MISSION_UNSUPPORTED, msg.mission_type)
+            return
+        count = self.mav.mission_count_encode(reply.sysid, reply.compid, len(self.stack.mission), 0)
+        reply(Extended(count, struct.pack("<I", self.mission_id)))
+
+    def _on_request_int(self, msg, reply: Reply, now: float) -> None:
+        self._send_item(msg, reply, True)
+
+    def _on_request(self, msg, reply: Reply, now: float) -> None:
+        self._send_item(msg, reply, False)
+
+    def _send_item(self, msg, reply: Reply, as_int: bool) -> None:
+        if getattr(msg, "mission_type", 0) != mavlink.MAV_MISSION_TYPE_MISSION:
+            self._ack(reply, mavlink.MAV_MISSION_UNSUPPORTED, msg.mission_type)
+            return
+        if not 0 <= msg.seq < len(self.stack.mission):
+            self._ack(reply, mavlink.MAV_MISSION_INVALID_SEQUENCE)
+            return
+        it = self.stack.mission[msg.seq]
+        current = 1 if msg.seq == self.current_seq() else 0
+        if as_int:
+            scale = LOCAL_XY_SCALE if it.frame in LOCAL_FRAMES else 1.0
+            out = self.mav.mission_item_int_encode(reply.sysid, reply.compid, it.seq, it.frame, it.command, current,
+                                                   it.autocontinue, it.param1, it.param2, it.param3, it.param4,
+                                                   _to_int(it.x, scale), _to_int(it.y, scale), it.z, 0)
+        else:
+            out = self.mav.mission_item_encode(reply.sysid, reply.compid, it.seq, it.frame, it.command, current,
+                                               it.autocontinue, it.param1, it.param2, it.param3, it.param4,
+                                               it.x, it.y, it.z, 0)
+        reply(out)
+
+    def _on_set_current(self, msg, reply: Reply, now: float) -> None:
+        try:
+            self.set_current(msg.seq)
+        except Refused as exc:
+            self._warn(str(exc))

@@ -1,0 +1,186 @@
+"""Message streams ("Message Interval" and the deprecated "Data streams" of mavlink.io).
+
+Each endpoint has its own table of stream intervals [us of sim time], DEFAULT_STREAMS_US at first;
+`step(t_us)` (once a control step) queues every message that is due at that sim time, so a flight
+at 50x real time looks to a script like one in real time. SET_MESSAGE_INTERVAL (param1 message id,
+param2 interval us: -1 off, 0 default; param7 = 2 every endpoint, else the requester's),
+GET_MESSAGE_INTERVAL (answered MESSAGE_INTERVAL: -1 off, 0 not available), REQUEST_MESSAGE (param7
+0/1 the requester, 2 every endpoint) and REQUEST_DATA_STREAM (a group of streams at req_message_rate
+Hz of sim time, as ArduPilot; MAVProxy and Mission Planner send it) change or use the tables.
+Without a running simulation a HEARTBEAT still goes out once a second of wall time.
+"""
+from __future__ import annotations
+
+import math
+
+from pymavlink.dialects.v20 import common as mavlink
+
+from ..commander import Refused
+from .messages import VehicleMessages
+from .outcome import Outcome
+from .transport import OUTBOX_MAX_BYTES, Endpoint, Reply, Transport
+
+MIN_STREAM_INTERVAL_US = 1000
+IDLE_HEARTBEAT_S = 1.0
+_FAR_FUTURE_US = 1 << 62
+
+# Default streams [message id -> interval us of sim time].
+DEFAULT_STREAMS_US = {
+    mavlink.MAVLINK_MSG_ID_HEARTBEAT: 1_000_000,
+    mavlink.MAVLINK_MSG_ID_SYS_STATUS: 1_000_000,
+    mavlink.MAVLINK_MSG_ID_SYSTEM_TIME: 1_000_000,
+    mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 1_000_000,
+    mavlink.MAVLINK_MSG_ID_HOME_POSITION: 5_000_000,
+    mavlink.MAVLINK_MSG_ID_MISSION_CURRENT: 1_000_000,
+    mavlink.MAVLINK_MSG_ID_ATTITUDE: 20_000,
+    mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 20_000,
+    mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED: 20_000,
+    mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 100_000,
+}
+# REQUEST_DATA_STREAM groups, after ArduPilot's.
+DATA_STREAM_GROUPS = {
+    mavlink.MAV_DATA_STREAM_EXTENDED_STATUS: (mavlink.MAVLINK_MSG_ID_SYS_STATUS, mavlink.MAVLINK_MSG_ID_MISSION_CURRENT,
+                                              mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE),
+    mavlink.MAV_DATA_STREAM_RAW_CONTROLLER: (mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED,),
+    mavlink.MAV_DATA_STREAM_POSITION: (mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
+                                       mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED),
+    mavlink.MAV_DATA_STREAM_EXTRA1: (mavlink.MAVLINK_MSG_ID_ATTITUDE,),
+    mavlink.MAV_DATA_STREAM_EXTRA3: (mavlink.MAVLINK_MSG_ID_SYSTEM_TIME, mavlink.MAVLINK_MSG_ID_HOME_POSITION),
+}
+# Messages REQUEST_MESSAGE can ask for once (the streams and these).
+ONE_SHOT_MESSAGES = frozenset(DEFAULT_STREAMS_US) | {mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION}
+
+
+class StreamTable:
+    """One endpoint's stream intervals and when each message is next due [us of sim time]."""
+
+    def __init__(self):
+        self.interval_us = dict(DEFAULT_STREAMS_US)
+        self.next_due_us: dict[int, int] = {}
+        self.next_any_due_us = 0
+
+    def set(self, msg_id: int, interval_us: int) -> None:
+        """interval_us > 0, or -1 for off; the message is due at once."""
+        self.interval_us[msg_id] = interval_us
+        self.next_due_us[msg_id] = 0
+        self.next_any_due_us = 0
+
+
+class Streams:
+    handles = frozenset({"REQUEST_DATA_STREAM"})
+
+    def __init__(self, transport: Transport, messages: VehicleMessages):
+        self.transport = transport
+        self.messages = messages
+        self.tables = {ep: StreamTable() for ep in transport.endpoints}
+        self._next_any_due_us = 0
+        self._idle_heartbeat_s = 0.0
+
+    # ---- the control step and idle time ---------------------------------------------------------
+    def step(self, t_us: int, now: float) -> None:
+        """Queue every message due at sim time t_us on every endpoint (one build of each message per step)."""
+        if t_us < self._next_any_due_us:
+            return
+        cache = {}
+        transport = self.transport
+        for ep, table in self.tables.items():
+            if t_us < table.next_any_due_us:
+                continue
+            batch = bytearray()
+            nxt = _FAR_FUTURE_US
+            next_due = table.next_due_us
+            for msg_id, interval in table.interval_us.items():
+                if interval <= 0:
+                    continue
+                due = next_due.get(msg_id, 0)
+                if t_us >= due:
+                    if msg_id in cache:
+                        msg = cache[msg_id]
+                    else:
+                        msg = cache[msg_id] = self.messages.build(msg_id)
+                    if msg is not None:
+                        batch += transport.encode(ep, msg)
+                    # a stream that fell behind by a whole interval restarts from now instead of bursting
+                    due = t_us + interval if t_us - due >= interval else due + interval
+                    next_due[msg_id] = due
+                nxt = min(nxt, due)
+            table.next_any_due_us = nxt
+            if batch:
+                ep.outbox += batch
+                if len(ep.outbox) >= OUTBOX_MAX_BYTES:
+                    transport.flush_endpoint(ep, now)
+        self._next_any_due_us = min(t.next_any_due_us for t in self.tables.values())
+
+    def idle(self, now: float) -> None:
+        """Without a running simulation, a HEARTBEAT once a second (wall clock)."""
+        if now - self._idle_heartbeat_s >= IDLE_HEARTBEAT_S:
+            self._idle_heartbeat_s = now
+            self.transport.broadcast(self.messages.build(mavlink.MAVLINK_MSG_ID_HEARTBEAT))
+
+    def _changed(self) -> None:
+        self._next_any_due_us = 0
+
+    # ---- REQUEST_DATA_STREAM --------------------------------------------------------------------
+    def handle(self, msg, reply: Reply, now: float) -> None:
+        """REQUEST_DATA_STREAM: the group's streams on the requester's endpoint at req_message_rate Hz of
+        sim time, or off (start_stop 0 or rate 0). MAV_DATA_STREAM_ALL = every group."""
+        if msg.req_stream_id == mavlink.MAV_DATA_STREAM_ALL:
+            ids = [i for group in DATA_STREAM_GROUPS.values() for i in group]
+        else:
+            ids = list(DATA_STREAM_GROUPS.get(msg.req_stream_id, ()))
+        on = msg.start_stop and msg.req_message_rate > 0
+        table = self.tables[reply.endpoint]
+        for msg_id in ids:
+            table.set(msg_id, max(int(1e6 / msg.req_message_rate), MIN_STREAM_INTERVAL_US) if on else -1)
+        table.next_any_due_us = 0
+        self._changed()
+
+    # ---- the commands of the message-interval protocol ------------------------------------------
+    def set_message_interval(self, p, reply: Reply) -> Outcome:
+        msg_id, interval = p[0], p[1]
+        if not math.isfinite(msg_id) or not math.isfinite(interval) or interval < -1:
+            raise Refused(f"message interval refused: message {msg_id!r}, interval {interval!r} us", "denied")
+        msg_id = int(msg_id)
+        if msg_id not in DEFAULT_STREAMS_US:
+            return Outcome(mavlink.MAV_RESULT_UNSUPPORTED, f"message {msg_id} cannot be streamed")
+        if interval == 0:
+            value = DEFAULT_STREAMS_US[msg_id]
+        elif interval < 0:
+            value = -1
+        else:
+            value = max(int(interval), MIN_STREAM_INTERVAL_US)
+        every = math.isfinite(p[6]) and int(p[6]) == 2
+        for ep, table in self.tables.items():
+            if every or ep is reply.endpoint:
+                table.set(msg_id, value)
+        self._changed()
+        return Outcome.ACCEPTED
+
+    def message_interval(self, ep: Endpoint, msg_id: float):
+        """MESSAGE_INTERVAL: the endpoint's interval, -1 when off, 0 when the message is not available."""
+        mid = int(msg_id) if math.isfinite(msg_id) else -1
+        interval = self.tables[ep].interval_us.get(mid, 0)
+        return self.transport.mav.message_interval_encode(max(mid, 0), -1 if interval < 0 else interval)
+
+    def get_message_interval(self, p, reply: Reply) -> Outcome:
+        reply(self.message_interval(reply.endpoint, p[0]))
+        return Outcome.ACCEPTED
+
+    def request_message(self, p, reply: Reply) -> Outcome:
+        if not math.isfinite(p[0]):
+            raise Refused("message request refused: NaN message id", "denied")
+        msg_id = int(p[0])
+        if msg_id == mavlink.MAVLINK_MSG_ID_MESSAGE_INTERVAL:
+            m = self.message_interval(reply.endpoint, p[1])
+        elif msg_id in ONE_SHOT_MESSAGES:
+            m = self.messages.build(msg_id)
+            if m is None:
+                return Outcome(mavlink.MAV_RESULT_TEMPORARILY_REJECTED,
+                               f"message {msg_id} not available before sensor data")
+        else:
+            return Outcome(mavlink.MAV_RESULT_UNSUPPORTED)
+        if math.isfinite(p[6]) and int(p[6]) == 2:
+            self.transport.broadcast(m, now=True)
+        else:
+            reply(m)
+        return Outcome.ACCEPTED

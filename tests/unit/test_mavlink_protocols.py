@@ -1,0 +1,376 @@
+"""The GCS link's protocols without a network: the real transport's framing and dispatch, a fake clock,
+datagrams put in and taken out by hand. Timeouts and retries are checked to the millisecond in
+microseconds of test time; tests/integration/test_mavlink_conformance.py checks the same rules over
+real UDP with real clients."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import common as mavlink
+
+from autopilot.commander import FlightStack, State
+from autopilot.mavlink.commands import CMD_RETRY_WINDOW_S
+from autopilot.mavlink.ground_link import GroundLink
+from autopilot.mavlink.mission import ITEM_RETRIES, ITEM_TIMEOUT_S, MISSION_CAPACITY, MissionState
+from autopilot.mavlink.params import PARAM_BURST, PARAM_BURST_GAP_S, ParamState
+from autopilot.mavlink.streams import DEFAULT_STREAMS_US
+from autopilot.mavlink.transport import PEER_TIMEOUT_S, Transport
+from autopilot.params import PARAM_SPECS
+from spider_link.contract import MAV_CMD_USER_1, encode_param
+
+GS_ADDR = ("127.0.0.1", 40001)
+OTHER_ADDR = ("127.0.0.1", 40002)
+GS_SYS, GS_COMP = 255, 190
+VEHICLE_SYS, VEHICLE_COMP = 1, mavlink.MAV_COMP_ID_AUTOPILOT1
+
+
+class FakeClock:
+    def __init__(self, t: float = 1000.0):
+        self.t = t
+
+    def __call__(self) -> float:
+        return self.t
+
+    def advance(self, dt_s: float) -> None:
+        self.t += dt_s
+
+
+class _NoSocket:
+    def close(self) -> None:
+        pass
+
+
+class RecordingTransport(Transport):
+    """The real transport with its sockets replaced by an inbox and a list of what was sent."""
+
+    def __init__(self, *args, **kwargs):
+        self.inbox: list[tuple[str, bytes, tuple[str, int]]] = []
+        self.sent: list[tuple[str, tuple[str, int], bytes]] = []
+        super().__init__(*args, **kwargs)
+
+    @staticmethod
+    def _bind(local):
+        return _NoSocket()
+
+    def _recv(self, ep):
+        for k, (name, data, addr) in enumerate(self.inbox):
+            if name == ep.name:
+                del self.inbox[k]
+                return data, addr
+        return None
+
+    def _sendto(self, ep, addr, data):
+        self.sent.append((ep.name, addr, bytes(data)))
+
+
+class Harness:
+    """A vehicle's GroundLink on a recording transport, and a ground station that talks to it."""
+
+    def __init__(self):
+        self.clock = FakeClock()
+        self.stack = FlightStack()
+        self.world: list[tuple[int, tuple]] = []
+        self.link = GroundLink(self.stack, 0, self._forward, clock=self.clock, transport_class=RecordingTransport,
+                               log=lambda text: None)
+        self.transport: RecordingTransport = self.link.transport
+        self.gs = mavlink.MAVLink(None, srcSystem=GS_SYS, srcComponent=GS_COMP)
+        self._parser = mavlink.MAVLink(None)
+        self._parser.robust_parsing = True
+
+    def _forward(self, command, params):
+        if abs(params[0]) > 2.0:
+            raise ValueError("fx outside [-2, 2]")
+        self.world.append((command, tuple(params)))
+
+    def send(self, msg, addr=GS_ADDR, endpoint: str = "api", mav=None) -> None:
+        """One datagram from the ground station, acted on at once."""
+        self.transport.inbox.append((endpoint, msg.pack(mav or self.gs), addr))
+        self.link.poll()
+
+    def received(self, addr=GS_ADDR, kinds=None) -> list:
+        """Messages sent to addr since the last call (every datagram to anyone is consumed)."""
+        out = []
+        for _name, to, data in self.transport.sent:
+            if to != addr:
+                continue
+            self._parser.buf = bytearray()
+            self._parser.buf_index = 0
+            for msg in self._parser.parse_buffer(data) or []:
+                if kinds is None or msg.get_type() in kinds:
+                    out.append(msg)
+        self.transport.sent.clear()
+        return out
+
+    def texts(self, addr=GS_ADDR) -> list[str]:
+        return [m.text for m in self.received(addr, {"STATUSTEXT"})]
+
+    def on_ground(self) -> None:
+        """A sensor frame at rest on the ground (the commander needs one to arm)."""
+        self.stack.update(0, np.zeros(12))
+        self.link.on_sim_step()
+        self.transport.sent.clear()
+
+    def tick(self, dt_s: float) -> None:
+        self.clock.advance(dt_s)
+        self.link.poll()
+
+
+def _item(h: Harness, seq: int, z: float = -1.0, sysid: int = VEHICLE_SYS):
+    return h.gs.mission_item_int_encode(sysid, VEHICLE_COMP, seq, mavlink.MAV_FRAME_LOCAL_NED,
+                                        mavlink.MAV_CMD_NAV_WAYPOINT, 0, 1, 0, 0, 0, math.nan,
+                                        int(seq * 1e4), 0, z, 0)
+
+
+def _upload(h: Harness, n: int) -> None:
+    h.send(h.gs.mission_count_encode(VEHICLE_SYS, VEHICLE_COMP, n, 0))
+    for seq in range(n):
+        h.send(_item(h, seq))
+
+
+@pytest.fixture
+def h() -> Harness:
+    return Harness()
+
+
+# ---- mission protocol --------------------------------------------------------------------------
+
+def test_upload_requests_each_item_then_replaces_the_mission_and_acks_with_a_plan_id(h):
+    h.send(h.gs.mission_count_encode(VEHICLE_SYS, VEHICLE_COMP, 3, 0))
+    assert h.link.mission.state == MissionState.UPLOADING
+    for seq in range(3):
+        req = h.received(kinds={"MISSION_REQUEST_INT"})
+        assert [(r.seq, r.target_system, r.target_component) for r in req] == [(seq, GS_SYS, GS_COMP)]
+        assert h.stack.mission == []                            # atomic: nothing stored before the last item
+        h.send(_item(h, seq))
+    acks = h.received(kinds={"MISSION_ACK"})
+    assert [a.type for a in acks] == [mavlink.MAV_MISSION_ACCEPTED]
+    assert h.link.mission.state == MissionState.IDLE
+    assert [it.x for it in h.stack.mission] == [0.0, 1.0, 2.0]
+    assert h.link.mission.mission_id != 0
+
+
+def test_item_requests_are_repeated_every_250_ms_five_times_then_the_upload_is_cancelled(h):
+    _upload(h, 2)
+    old = list(h.stack.mission)
+    h.received()
+    h.send(h.gs.mission_count_encode(VEHICLE_SYS, VEHICLE_COMP, 4, 0))
+    h.send(_item(h, 0))
+    assert [r.seq for r in h.received(kinds={"MISSION_REQUEST_INT"})] == [0, 1]
+    for retry in range(ITEM_RETRIES):
+        h.tick(ITEM_TIMEOUT_S - 0.001)
+        assert h.received(kinds={"MISSION_REQUEST_INT"}) == []          # not before 250 ms
+        h.tick(0.001)
+        assert [r.seq for r in h.received(kinds={"MISSION_REQUEST_INT"})] == [1], retry
+    h.tick(ITEM_TIMEOUT_S - 0.001)
+    assert h.link.mission.state == MissionState.UPLOADING
+    h.tick(0.001)                                                       # 1.5 s after the last item heard
+    msgs = h.received(kinds={"MISSION_ACK", "MISSION_REQUEST_INT", "STATUSTEXT"})
+    assert [(m.get_type(), getattr(m, "type", None)) for m in msgs if m.get_type() != "STATUSTEXT"] == \
+        [("MISSION_ACK", mavlink.MAV_MISSION_OPERATION_CANCELLED)]
+    assert any("timed out" in m.text for m in msgs if m.get_type() == "STATUSTEXT")
+    assert h.link.mission.state == MissionState.IDLE
+    assert h.stack.mission == old
+
+
+def test_an_item_that_arrives_restarts_the_retry_count(h):
+    h.send(h.gs.mission_count_encode(VEHICLE_SYS, VEHICLE_COMP, 3, 0))
+    for seq in range(3):
+        for _ in range(ITEM_RETRIES):                 # each item only after its last retry
+            h.tick(ITEM_TIMEOUT_S)
+        h.send(_item(h, seq))
+    assert [a.type for a in h.received(kinds={"MISSION_ACK"})] == [mavlink.MAV_MISSION_ACCEPTED]
+    assert len(h.stack.mission) == 3
+
+
+def test_out_of_order_and_duplicate_items_are_dropped_and_the_expected_one_re_requested(h):
+    h.send(h.gs.mission_count_encode(VEHICLE_SYS, VEHICLE_COMP, 3, 0))
+    h.send(_item(h, 0))
+    h.send(_item(h, 2))                 # ahead
+    h.send(_item(h, 0))                 # a duplicate
+    assert [r.seq for r in h.received(kinds={"MISSION_REQUEST_INT"})] == [0, 1, 1, 1]
+    h.send(_item(h, 1))
+    h.send(_item(h, 2))
+    assert [it.seq for it in h.stack.mission] == [0, 1, 2]
+
+
+def test_a_lost_final_ack_is_answered_again_when_the_last_item_is_resent(h):
+    _upload(h, 2)
+    first = h.received(kinds={"MISSION_ACK"})
+    h.send(_item(h, 1))
+    again = h.received(kinds={"MISSION_ACK"})
+    assert [a.type for a in first] == [a.type for a in again] == [mavlink.MAV_MISSION_ACCEPTED]
+    h.send(_item(h, 0))                 # not the last one: no upload in progress
+    assert [a.type for a in h.received(kinds={"MISSION_ACK"})] == [mavlink.MAV_MISSION_ERROR]
+
+
+def test_a_second_uploader_is_denied_while_the_first_goes_on(h):
+    other = mavlink.MAVLink(None, srcSystem=254, srcComponent=190)
+    h.send(h.gs.mission_count_encode(VEHICLE_SYS, VEHICLE_COMP, 2, 0))
+    h.send(other.mission_count_encode(VEHICLE_SYS, VEHICLE_COMP, 5, 0), addr=OTHER_ADDR, mav=other)
+    assert [a.type for a in h.received(OTHER_ADDR, {"MISSION_ACK"})] == [mavlink.MAV_MISSION_DENIED]
+    h.send(_item(h, 0))
+    h.send(_item(h, 1))
+    assert len(h.stack.mission) == 2
+
+
+def test_an_error_ack_from_the_uploader_cancels_and_keeps_the_old_mission(h):
+    _upload(h, 1)
+    h.send(h.gs.mission_count_encode(VEHICLE_SYS, VEHICLE_COMP, 3, 0))
+    h.send(h.gs.mission_ack_encode(VEHICLE_SYS, VEHICLE_COMP, mavlink.MAV_MISSION_OPERATION_CANCELLED, 0))
+    h.received()
+    assert h.link.mission.state == MissionState.IDLE
+    assert len(h.stack.mission) == 1
+    h.tick(10 * ITEM_TIMEOUT_S)
+    assert h.received(kinds={"MISSION_REQUEST_INT"}) == []
+
+
+def test_an_invalid_item_ends_the_upload_with_its_param_index(h):
+    h.send(h.gs.mission_count_encode(VEHICLE_SYS, VEHICLE_COMP, 2, 0))
+    h.send(_item(h, 0, z=math.nan))
+    assert [a.type for a in h.received(kinds={"MISSION_ACK"})] == [mavlink.MAV_MISSION_INVALID_PARAM7]
+    assert h.link.mission.state == MissionState.IDLE and h.stack.mission == []
+
+
+def test_a_count_above_capacity_is_answered_no_space(h):
+    h.send(h.gs.mission_count_encode(VEHICLE_SYS, VEHICLE_COMP, MISSION_CAPACITY + 1, 0))
+    assert [a.type for a in h.received(kinds={"MISSION_ACK"})] == [mavlink.MAV_MISSION_NO_SPACE]
+    assert h.link.mission.state == MissionState.IDLE
+
+
+def test_messages_for_another_system_are_not_acted_on(h):
+    h.send(h.gs.mission_count_encode(VEHICLE_SYS + 1, VEHICLE_COMP, 2, 0))
+    assert h.received() == [] and h.link.mission.state == MissionState.IDLE
+
+
+# ---- command protocol --------------------------------------------------------------------------
+
+def _command(h: Harness, command: int, *params, confirmation: int = 0):
+    p = list(params) + [0.0] * (7 - len(params))
+    return h.gs.command_long_encode(VEHICLE_SYS, VEHICLE_COMP, command, confirmation, *p)
+
+
+def test_a_retry_with_higher_confirmation_is_answered_but_acted_on_once_within_the_window(h):
+    h.send(_command(h, MAV_CMD_USER_1, 0.1, 0, 0, 1))
+    h.tick(CMD_RETRY_WINDOW_S - 0.01)
+    h.send(_command(h, MAV_CMD_USER_1, 0.1, 0, 0, 1, confirmation=1))
+    assert len(h.world) == 1
+    assert [a.result for a in h.received(kinds={"COMMAND_ACK"})] == [mavlink.MAV_RESULT_ACCEPTED] * 2
+    h.tick(0.02)                                           # past the window: a new command
+    h.send(_command(h, MAV_CMD_USER_1, 0.1, 0, 0, 1, confirmation=2))
+    assert len(h.world) == 2
+
+
+def test_a_retry_with_other_parameters_is_a_new_command(h):
+    h.send(_command(h, MAV_CMD_USER_1, 0.1, 0, 0, 1))
+    h.send(_command(h, MAV_CMD_USER_1, 0.2, 0, 0, 1, confirmation=1))
+    assert [p[0] for _, p in h.world] == [pytest.approx(0.1), pytest.approx(0.2)]
+
+
+def test_a_refused_world_command_is_denied_with_its_reason_first(h):
+    h.send(_command(h, MAV_CMD_USER_1, 5.0, 0, 0, 1))
+    msgs = h.received(kinds={"STATUSTEXT", "COMMAND_ACK"})
+    assert [m.get_type() for m in msgs] == ["STATUSTEXT", "COMMAND_ACK"]
+    assert "fx" in msgs[0].text and msgs[1].result == mavlink.MAV_RESULT_DENIED
+    assert h.world == []
+
+
+def test_unknown_commands_are_unsupported(h):
+    h.send(_command(h, 31999))
+    assert [(a.command, a.result) for a in h.received(kinds={"COMMAND_ACK"})] == \
+        [(31999, mavlink.MAV_RESULT_UNSUPPORTED)]
+
+
+def test_arming_waits_for_the_simulator_and_then_arms(h):
+    h.send(_command(h, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1))
+    assert [a.result for a in h.received(kinds={"COMMAND_ACK"})] == [mavlink.MAV_RESULT_TEMPORARILY_REJECTED]
+    h.on_ground()
+    h.tick(2.5)                                            # the simulator silent for longer than HIL_SILENT_S
+    h.send(_command(h, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1))
+    assert [a.result for a in h.received(kinds={"COMMAND_ACK"})] == [mavlink.MAV_RESULT_TEMPORARILY_REJECTED]
+    h.on_ground()
+    h.send(_command(h, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1))
+    assert [a.result for a in h.received(kinds={"COMMAND_ACK"})] == [mavlink.MAV_RESULT_ACCEPTED]
+    assert h.stack.state == State.ARMED
+
+
+def test_px4_mission_mode_by_set_mode_needs_a_mission(h):
+    h.on_ground()
+    h.send(_command(h, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1))
+    h.send(_command(h, mavlink.MAV_CMD_DO_SET_MODE, 1, 4, 4))
+    assert [a.result for a in h.received(kinds={"COMMAND_ACK"})][-1] == mavlink.MAV_RESULT_FAILED
+    _upload(h, 2)
+    h.send(_command(h, mavlink.MAV_CMD_DO_SET_MODE, 1, 4, 4))
+    assert [a.result for a in h.received(kinds={"COMMAND_ACK"})][-1] == mavlink.MAV_RESULT_ACCEPTED
+    assert h.stack.state == State.MISSION
+
+
+# ---- parameter protocol ------------------------------------------------------------------------
+
+def test_the_parameter_list_goes_out_in_bursts_paced_by_the_clock(h):
+    h.send(h.gs.param_request_list_encode(VEHICLE_SYS, VEHICLE_COMP))
+    assert len(h.received(kinds={"PARAM_VALUE"})) == PARAM_BURST
+    assert h.link.params.state == ParamState.LISTING
+    h.tick(PARAM_BURST_GAP_S / 2)
+    assert h.received(kinds={"PARAM_VALUE"}) == []
+    seen = PARAM_BURST
+    while h.link.params.state == ParamState.LISTING:
+        h.tick(PARAM_BURST_GAP_S)
+        seen += len(h.received(kinds={"PARAM_VALUE"}))
+    assert seen == len(PARAM_SPECS)
+
+
+def test_param_set_of_an_int32_bytewise_and_a_refusal_that_answers_the_value_in_force(h):
+    wire = encode_param(1, mavlink.MAV_PARAM_TYPE_INT32)
+    h.send(h.gs.param_set_encode(VEHICLE_SYS, VEHICLE_COMP, b"ALT_CTRL", wire, mavlink.MAV_PARAM_TYPE_INT32))
+    assert h.stack.params.get("ALT_CTRL") == 1
+    h.received()
+    h.send(h.gs.param_set_encode(VEHICLE_SYS, VEHICLE_COMP, b"MIS_ACC_RAD", 1e9, mavlink.MAV_PARAM_TYPE_REAL32))
+    msgs = h.received(kinds={"PARAM_VALUE", "STATUSTEXT"})
+    assert any(m.get_type() == "STATUSTEXT" and "refused" in m.text for m in msgs)
+    assert [m.param_value for m in msgs if m.get_type() == "PARAM_VALUE"] == [pytest.approx(0.1)]
+
+
+# ---- streams and peers -------------------------------------------------------------------------
+
+def _stream_counts(h: Harness, t_end_us: int, addrs) -> dict:
+    """Messages each address received in control steps at sim times [0, t_end_us)."""
+    counts = {addr: {} for addr in addrs}
+    for t_us in range(0, t_end_us, 5000):
+        h.stack.update(t_us, np.zeros(12))
+        h.link.on_sim_step()
+        h.transport.flush()
+        for _name, to, data in h.transport.sent:
+            if to in counts:
+                for m in h._parser.parse_buffer(data) or []:
+                    counts[to][m.get_type()] = counts[to].get(m.get_type(), 0) + 1
+        h.transport.sent.clear()
+    return counts
+
+
+def test_streams_run_at_sim_time_rates_and_a_peer_changes_only_its_own_endpoint(h):
+    ground_station = ("127.0.0.1", 14550)
+    h.send(_command(h, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_ATTITUDE, 100_000))
+    counts = _stream_counts(h, 1_000_000, (GS_ADDR, ground_station))
+    assert counts[GS_ADDR]["ATTITUDE"] == 10                   # 10 Hz of sim time, for the API peer
+    assert counts[GS_ADDR]["LOCAL_POSITION_NED"] == \
+        1_000_000 // DEFAULT_STREAMS_US[mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED]
+    assert counts[ground_station]["ATTITUDE"] == 50            # the other endpoint keeps its default
+    assert counts[GS_ADDR]["HEARTBEAT"] == counts[ground_station]["HEARTBEAT"] == 1
+
+
+def test_a_silent_peer_is_forgotten_after_the_peer_timeout(h):
+    h.send(h.gs.heartbeat_encode(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0))
+    assert GS_ADDR in h.transport.endpoints[1].peers
+    h.clock.advance(PEER_TIMEOUT_S + 0.01)
+    h.transport.broadcast(h.link.messages.heartbeat(), now=True)
+    assert GS_ADDR not in h.transport.endpoints[1].peers
+    assert h.received(GS_ADDR) == []
+
+
+def test_garbage_is_counted_and_never_makes_a_peer(h):
+    h.transport.inbox.append(("api", b"\xfd\x09garbage", OTHER_ADDR))
+    h.link.poll()
+    assert h.link.bad_frames >= 1
+    assert OTHER_ADDR not in h.transport.endpoints[1].peers
