@@ -14,10 +14,11 @@ import numpy as np
 from autopilot import cascade
 from autopilot.commander import FlightStack, State
 from autopilot.control.laws import CS_BLOCK, CS_KA, CS_S
-from autopilot.mission_item import USER_1, USER_2, MissionItem
+from autopilot.mission_item import MissionItem
 from autopilot.params import ParamStore
-from sitl.vehicle import ForceDisturbance, Vehicle
+from sitl.vehicle import Vehicle
 from sitl.vehicle_params import Perturbation
+from sitl.world import apply_world_command
 
 from .experiments import Experiment, Samples, controller_params
 
@@ -40,16 +41,6 @@ class FlightRecord:
     def samples(self) -> Samples:
         st, ref = self.state, self.reference
         return Samples(self.t_s, st[:, 0], st[:, 1], -st[:, 2], ref[:, 0], ref[:, 1], ref[:, 2])
-
-
-def apply_world_command(vehicle: Vehicle, command: int, params: tuple[float, ...]) -> None:
-    """USER_1 (force) and USER_2 (perturbation), validated before anything is applied."""
-    if command == USER_1:
-        vehicle.set_disturbance(ForceDisturbance.from_command(*params[:4], start_us=vehicle.time_us))
-    elif command == USER_2:
-        vehicle.set_perturbation(Perturbation(*params[:4]))
-    else:
-        raise ValueError(f"not a world command: {command}")
 
 
 def fly(mission: list[MissionItem], params: ParamStore, perturbation: Perturbation = Perturbation(),

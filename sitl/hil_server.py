@@ -23,18 +23,18 @@ import socket
 import struct
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from spider_link import hil_codec
-from spider_link.contract import LOOPBACK, MAV_CMD_USER_1, MAV_CMD_USER_2, SIM_SYSTEM_ID
+from spider_link.contract import LOOPBACK, SIM_SYSTEM_ID, WORLD_COMMANDS
 from spider_link.fastlink import HIL_MESSAGES, FastLink, parse_datagram
 
 from .sensors import SENSOR_LEN, Sensors
-from .vehicle import ForceDisturbance, Vehicle
-from .vehicle_params import Perturbation
+from .vehicle import Vehicle
+from .world import apply_world_command
 
 LOCKSTEP_POLL_S = 0.05              # how often a lockstep wait looks up (stall reports, signals)
 
@@ -53,7 +53,6 @@ class LinkStats:
     commands: int = 0
     first_frame_wall: float | None = None
     last_frame_wall: float | None = None
-    events: list[str] = field(default_factory=list)
 
 
 class HilServer:
@@ -169,21 +168,16 @@ class HilServer:
     def _on_command(self, msg, addr) -> None:
         self.stats.commands += 1
         result = mavlink.MAV_RESULT_ACCEPTED
-        try:
-            if msg.command == MAV_CMD_USER_1:
-                d = ForceDisturbance.from_command(msg.param1, msg.param2, msg.param3, msg.param4,
-                                                  start_us=self.vehicle.time_us)
-                self.vehicle.set_disturbance(d)
-                self.stats.events.append(f"t={self.vehicle.time_us * 1e-6:.3f}s force {d.force_n} N for {msg.param4} s")
-            elif msg.command == MAV_CMD_USER_2:
-                p = Perturbation(msg.param1, msg.param2, msg.param3, msg.param4)
-                self.vehicle.set_perturbation(p)
-                self.stats.events.append(f"t={self.vehicle.time_us * 1e-6:.3f}s perturbation {p}")
-            else:
-                result = mavlink.MAV_RESULT_UNSUPPORTED
-        except ValueError as exc:
-            self.log(f"command {msg.command} refused: {exc}")
-            result = mavlink.MAV_RESULT_DENIED
+        if msg.command not in WORLD_COMMANDS:
+            result = mavlink.MAV_RESULT_UNSUPPORTED
+        else:
+            try:
+                applied = apply_world_command(self.vehicle, msg.command,
+                                              (msg.param1, msg.param2, msg.param3, msg.param4))
+                self.log(f"t={self.vehicle.time_us * 1e-6:.3f}s {applied}")
+            except ValueError as exc:
+                self.log(f"command {msg.command} refused: {exc}")
+                result = mavlink.MAV_RESULT_DENIED
         ack = self.mav.command_ack_encode(msg.command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent())
         self.sock.sendto(ack.pack(self.mav), addr)
 
