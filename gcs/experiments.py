@@ -21,6 +21,7 @@ from .mission_files import load_mission
 
 PAPER_DIR = Path(__file__).resolve().parent.parent / "missions" / "paper"
 CONTROLLERS = ("masmc", "smc", "pid")
+CONTROLLER_LABELS = {"masmc": "MASMC", "smc": "SMC", "pid": "PID"}     # as tables and figures name them
 CASE_ORDER = ("altitude_step", "rangeability", "square", "perturbed_step", "perturbed_square", "disturbance")
 
 
