@@ -155,7 +155,8 @@ def main(argv=None) -> int:
     ru = resource.getrusage(resource.RUSAGE_SELF)
     log(f"cpu {ru.ru_utime:.2f} s user, {ru.ru_stime:.2f} s system; "
         f"{ru.ru_nvcsw} voluntary, {ru.ru_nivcsw} involuntary context switches")
-    log(f"exit: {hil.frames} frames, bad HIL frames {hil.bad_frames}, bad GCS frames {gcs.bad_frames}")
+    log(f"exit: {hil.frames} frames, bad HIL frames {hil.bad_frames}, bad GCS frames {gcs.bad_frames}, "
+        f"GCS messages for another system {gcs.not_for_us}")
     gcs.close()
     hil.close()
     if tel:

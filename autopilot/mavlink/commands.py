@@ -42,6 +42,7 @@ from .mission import MissionProtocol
 from .outcome import Outcome
 from .streams import Streams
 from .transport import Reply, Transport
+from .validation import integer
 
 CMD_RETRY_WINDOW_S = 3.0     # a re-send within this is the same command
 ARM_MAGIC_FORCE = 21196      # COMPONENT_ARM_DISARM param2: disarm even in flight
@@ -147,19 +148,21 @@ class CommandProtocol:
     # ---- the commands ---------------------------------------------------------------------------
     def _arm_disarm(self, p, reply: Reply, now: float) -> Outcome:
         st = self.stack
+        if p[0] not in (0, 1):
+            raise Refused(f"arm/disarm refused: param1 {p[0]!r} is neither 1 (arm) nor 0 (disarm)", "denied")
+        force = integer(p[1], "arm/disarm refused: force code (param2)", default=0) == ARM_MAGIC_FORCE
         if p[0] == 1:
             problem = self.watch.arming_problem(st.measurement is not None, now)
             if problem is not None and st.state == State.DISARMED:
                 raise Refused(problem, "temporarily_rejected")
             st.arm()
-        elif p[0] == 0:
-            st.disarm(force=int(p[1]) == ARM_MAGIC_FORCE)
         else:
-            raise Refused(f"arm/disarm refused: param1 {p[0]!r} is neither 1 (arm) nor 0 (disarm)", "denied")
+            st.disarm(force=force)
         return Outcome.ACCEPTED
 
     def _takeoff(self, p, reply: Reply, now: float) -> Outcome:
-        self.stack.takeoff(p[6] if math.isfinite(p[6]) and p[6] > 0 else DEFAULT_TAKEOFF_ALT_M)
+        """param7 altitude [m]; NaN (unused) = DEFAULT_TAKEOFF_ALT_M; the commander DENIES the rest outside its range."""
+        self.stack.takeoff(DEFAULT_TAKEOFF_ALT_M if math.isnan(p[6]) else p[6])
         return Outcome.ACCEPTED
 
     def _land(self, p, reply: Reply, now: float) -> Outcome:
@@ -167,9 +170,7 @@ class CommandProtocol:
         return Outcome.ACCEPTED
 
     def _mission_start(self, p, reply: Reply, now: float) -> Outcome:
-        if not math.isfinite(p[0]) or p[0] != int(p[0]):
-            raise Refused(f"mission start refused: first item {p[0]!r} is not an item number", "denied")
-        self.stack.start_mission(int(p[0]))
+        self.stack.start_mission(integer(p[0], "mission start refused: first item (param1)"))
         return Outcome.ACCEPTED
 
     def _pause_continue(self, p, reply: Reply, now: float) -> Outcome:
@@ -184,10 +185,9 @@ class CommandProtocol:
         return Outcome.ACCEPTED
 
     def _set_mission_current(self, p, reply: Reply, now: float) -> Outcome:
-        if p[0] != -1:
-            if not math.isfinite(p[0]) or p[0] != int(p[0]):
-                raise Refused(f"set current item refused: {p[0]!r} is not an item number", "denied")
-            self.mission.set_current(int(p[0]))
+        seq = integer(p[0], "set current item refused: item (param1)")
+        if seq != -1:
+            self.mission.set_current(seq)
         return Outcome.ACCEPTED
 
     def _send(self, msg_id: int) -> Callable[[tuple, Reply, float], Outcome]:
@@ -207,13 +207,11 @@ class CommandProtocol:
     def set_mode(self, p) -> Outcome:
         """DO_SET_MODE with PX4's custom modes: param1 base mode (custom mode flag), param2 main, param3 sub mode."""
         st = self.stack
-        base, main, sub = p[0], p[1], p[2]
-        if not all(math.isfinite(v) for v in (base, main, sub)):
-            raise Refused("set mode refused: NaN mode numbers", "denied")
-        if not int(base) & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED or int(main) != PX4_MAIN_AUTO:
+        base, main, sub = (integer(v, f"set mode refused: {name}") for v, name in
+                           zip(p[:3], ("base mode (param1)", "main mode (param2)", "sub mode (param3)")))
+        if not base & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED or main != PX4_MAIN_AUTO:
             return Outcome(mavlink.MAV_RESULT_UNSUPPORTED,
-                           f"mode {int(base)}/{int(main)}/{int(sub)} unsupported: only PX4 AUTO (custom 4) sub modes")
-        sub = int(sub)
+                           f"mode {base}/{main}/{sub} unsupported: only PX4 AUTO (custom 4) sub modes")
         if sub == PX4_SUB_MISSION:
             if st.state != State.MISSION:
                 st.start_mission()

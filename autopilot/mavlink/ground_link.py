@@ -13,7 +13,8 @@ Each protocol has `handle(msg, reply, now)`; those with timers have `tick(now)`;
 the injected clock (time.monotonic in the process), so their timeouts and retries are unit-tested
 with a fake clock (tests/unit/test_mavlink_protocols.py). Messages are dispatched from a table of
 message type -> protocol built from each protocol's `handles`. Only messages addressed to this
-vehicle (target_system 0 or ours, target_component 0 or ours) reach a protocol; a ground station's
+vehicle (target_system ours, target_component 0 or ours, as PX4: `_addressed_to_us`) reach a
+protocol, and are counted otherwise; a ground station's
 HEARTBEAT makes it a peer and is not acted on. One bad message never takes the vehicle down: it is
 counted and logged. STATUSTEXT (refusals and their reasons, arming, mission events) goes to every
 endpoint. Times on this link are sim time: time_boot_ms = sim time and the streams run at sim-time
@@ -42,6 +43,8 @@ from .streams import Streams
 from .transport import Reply, Transport
 
 _DEBUG = bool(os.environ.get("SPIDER_GCS_DEBUG"))
+_COMMANDS = frozenset({"COMMAND_LONG", "COMMAND_INT"})
+BROADCAST_COMMANDS = frozenset({mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, mavlink.MAV_CMD_REQUEST_PROTOCOL_VERSION})
 
 
 def _stderr_log(text: str) -> None:
@@ -73,6 +76,7 @@ class GroundLink:
         self.params = ParamProtocol(stack, self.transport)
         self.commands = CommandProtocol(stack, self.transport, self.messages, self.streams, self.mission, self.watch,
                                         forward_world)
+        self.not_for_us = 0          # messages a protocol handles, addressed to another system or component
         self._timed = (self.mission, self.params, self.commands)
         self._dispatch = {kind: proto for proto in (self.streams, self.commands, self.params, self.mission)
                           for kind in proto.handles}
@@ -142,14 +146,25 @@ class GroundLink:
         if _DEBUG and kind != "HEARTBEAT":
             self.log(f"rx {reply.endpoint.name} {reply.addr}: {msg}")
         proto = self._dispatch.get(kind)
-        if proto is None or not self._addressed_to_us(msg):
+        if proto is None:
+            return
+        if not self._addressed_to_us(msg):
+            self.not_for_us += 1
             return
         proto.handle(msg, reply, self.clock())
 
     def _addressed_to_us(self, msg) -> bool:
-        ts = getattr(msg, "target_system", 0)
-        tc = getattr(msg, "target_component", 0)
-        return ts in (0, self.sysid) and tc in (0, self.compid)
+        """PX4's rule (mavlink_receiver.cpp evaluate_target_ok, mavlink_mission.cpp CHECK_SYSID_COMPID_MISSION):
+        target_system must be ours and target_component ours or 0 (missions also MAV_COMP_ID_MISSIONPLANNER);
+        only the capability request may be broadcast (target_system 0)."""
+        kind = msg.get_type()
+        ts = msg.target_system
+        if kind in _COMMANDS and msg.command in BROADCAST_COMMANDS:
+            return ts in (0, self.sysid)
+        if ts != self.sysid:
+            return False
+        tc = getattr(msg, "target_component", 0)          # SET_MODE has none
+        return tc == 0 or tc == self.compid or (kind.startswith("MISSION_") and tc == mavlink.MAV_COMP_ID_MISSIONPLANNER)
 
     def close(self) -> None:
         self.transport.close()

@@ -18,6 +18,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from ..commander import Refused
 from .messages import VehicleMessages
 from .outcome import Outcome
+from .validation import integer
 from .transport import OUTBOX_MAX_BYTES, Endpoint, Reply, Transport
 
 MIN_STREAM_INTERVAL_US = 1000
@@ -137,10 +138,11 @@ class Streams:
 
     # ---- the commands of the message-interval protocol ------------------------------------------
     def set_message_interval(self, p, reply: Reply) -> Outcome:
-        msg_id, interval = p[0], p[1]
-        if not math.isfinite(msg_id) or not math.isfinite(interval) or interval < -1:
-            raise Refused(f"message interval refused: message {msg_id!r}, interval {interval!r} us", "denied")
-        msg_id = int(msg_id)
+        msg_id = integer(p[0], "message interval refused: message id (param1)")
+        interval = integer(p[1], "message interval refused: interval us (param2)")
+        every = integer(p[6], "message interval refused: response target (param7)", default=0) == 2
+        if interval < -1:
+            raise Refused(f"message interval refused: interval {interval} us (-1 off, 0 default, > 0 us)", "denied")
         if msg_id not in DEFAULT_STREAMS_US:
             return Outcome(mavlink.MAV_RESULT_UNSUPPORTED, f"message {msg_id} cannot be streamed")
         if interval == 0:
@@ -148,30 +150,27 @@ class Streams:
         elif interval < 0:
             value = -1
         else:
-            value = max(int(interval), MIN_STREAM_INTERVAL_US)
-        every = math.isfinite(p[6]) and int(p[6]) == 2
+            value = max(interval, MIN_STREAM_INTERVAL_US)
         for ep, table in self.tables.items():
             if every or ep is reply.endpoint:
                 table.set(msg_id, value)
         self._changed()
         return Outcome.ACCEPTED
 
-    def message_interval(self, ep: Endpoint, msg_id: float):
+    def message_interval(self, ep: Endpoint, msg_id: int):
         """MESSAGE_INTERVAL: the endpoint's interval, -1 when off, 0 when the message is not available."""
-        mid = int(msg_id) if math.isfinite(msg_id) else -1
-        interval = self.tables[ep].interval_us.get(mid, 0)
-        return self.transport.mav.message_interval_encode(max(mid, 0), -1 if interval < 0 else interval)
+        interval = self.tables[ep].interval_us.get(msg_id, 0)
+        return self.transport.mav.message_interval_encode(max(msg_id, 0), -1 if interval < 0 else interval)
 
     def get_message_interval(self, p, reply: Reply) -> Outcome:
-        reply(self.message_interval(reply.endpoint, p[0]))
+        reply(self.message_interval(reply.endpoint, integer(p[0], "message interval request refused: message id")))
         return Outcome.ACCEPTED
 
     def request_message(self, p, reply: Reply) -> Outcome:
-        if not math.isfinite(p[0]):
-            raise Refused("message request refused: NaN message id", "denied")
-        msg_id = int(p[0])
+        msg_id = integer(p[0], "message request refused: message id (param1)")
+        every = integer(p[6], "message request refused: response target (param7)", default=0) == 2
         if msg_id == mavlink.MAVLINK_MSG_ID_MESSAGE_INTERVAL:
-            m = self.message_interval(reply.endpoint, p[1])
+            m = self.message_interval(reply.endpoint, integer(p[1], "message request refused: message id (param2)"))
         elif msg_id in ONE_SHOT_MESSAGES:
             m = self.messages.build(msg_id)
             if m is None:
@@ -179,7 +178,7 @@ class Streams:
                                f"message {msg_id} not available before sensor data")
         else:
             return Outcome(mavlink.MAV_RESULT_UNSUPPORTED)
-        if math.isfinite(p[6]) and int(p[6]) == 2:
+        if every:
             self.transport.broadcast(m, now=True)
         else:
             reply(m)

@@ -374,3 +374,86 @@ def test_garbage_is_counted_and_never_makes_a_peer(h):
     h.link.poll()
     assert h.link.bad_frames >= 1
     assert OTHER_ADDR not in h.transport.endpoints[1].peers
+
+
+# ---- addressing and parameter validation ---------------------------------------------------------
+
+def _fly_mission(h: Harness) -> None:
+    h.on_ground()
+    _upload(h, 3)
+    h.send(_command(h, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1))
+    h.send(_command(h, mavlink.MAV_CMD_MISSION_START, 0, 2))
+    h.stack.update(5000, np.zeros(12))
+    h.link.on_sim_step()
+    assert h.stack.state == State.MISSION
+    h.received()
+
+
+def test_a_stranger_s_broadcast_set_current_does_not_restart_a_running_mission(h):
+    _fly_mission(h)
+    stranger = mavlink.MAVLink(None, srcSystem=77, srcComponent=1)
+    h.stack.set_current_item(2)
+    h.send(stranger.mission_set_current_encode(0, 0, 0), addr=OTHER_ADDR, mav=stranger)
+    assert h.stack.current_item == 2 and h.link.not_for_us == 1
+    h.send(h.gs.mission_set_current_encode(VEHICLE_SYS, VEHICLE_COMP, 1))
+    assert h.stack.current_item == 1
+
+
+@pytest.mark.parametrize("target", [(0, 0), (VEHICLE_SYS + 1, 0), (VEHICLE_SYS, 42)])
+def test_commands_params_and_stream_requests_for_another_system_or_component_are_ignored(h, target):
+    h.send(h.gs.command_long_encode(*target, MAV_CMD_USER_1, 0, 0.1, 0, 0, 1, 0, 0, 0))
+    h.send(h.gs.param_set_encode(*target, b"ALT_CTRL", 1.0, mavlink.MAV_PARAM_TYPE_REAL32))
+    h.send(h.gs.request_data_stream_encode(*target, mavlink.MAV_DATA_STREAM_ALL, 0, 0))
+    assert h.world == [] and h.received() == [] and h.link.not_for_us == 3
+    assert h.stack.params.get("ALT_CTRL") == 2
+
+
+def test_the_capability_request_may_be_broadcast(h):
+    h.send(h.gs.command_long_encode(0, 0, mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, 0, 1, 0, 0, 0, 0, 0, 0))
+    assert [m.get_type() for m in h.received(kinds={"AUTOPILOT_VERSION", "COMMAND_ACK"})] == \
+        ["AUTOPILOT_VERSION", "COMMAND_ACK"]
+
+
+@pytest.mark.parametrize("altitude", [math.inf, -5.0, 0.0, 500.0])
+def test_takeoff_to_an_impossible_altitude_is_denied(h, altitude):
+    h.on_ground()
+    h.send(_command(h, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1))
+    h.send(_command(h, mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, altitude))
+    assert [a.result for a in h.received(kinds={"COMMAND_ACK"})][-1] == mavlink.MAV_RESULT_DENIED
+    assert h.stack.state == State.ARMED
+
+
+def test_takeoff_without_an_altitude_climbs_to_the_default(h):
+    h.on_ground()
+    h.send(_command(h, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1))
+    h.send(_command(h, mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, math.nan))
+    assert h.stack.state == State.TAKEOFF
+
+
+def test_a_force_code_that_is_not_an_integer_is_denied_and_does_not_disarm_in_flight(h):
+    _fly_mission(h)
+    h.stack.measurement = np.array([0, 0, -1.0] + [0.0] * 9)          # 1 m up
+    h.send(_command(h, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 21196.4))
+    acks = h.received(kinds={"COMMAND_ACK"})
+    assert [a.result for a in acks] == [mavlink.MAV_RESULT_DENIED] and h.stack.state == State.MISSION
+    h.send(_command(h, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 21196))
+    assert h.stack.state == State.DISARMED
+
+
+@pytest.mark.parametrize("msg_id, interval", [(-0.9, 1000), (math.nan, 1000), (30.5, 1000), (30, 1000.5),
+                                              (30, math.inf), (30, -2)])
+def test_message_interval_fields_that_are_not_integers_are_denied_and_change_nothing(h, msg_id, interval):
+    before = {ep.name: dict(t.interval_us) for ep, t in h.link.streams.tables.items()}
+    h.send(_command(h, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, interval))
+    msgs = h.received(kinds={"COMMAND_ACK", "STATUSTEXT"})
+    assert [m.result for m in msgs if m.get_type() == "COMMAND_ACK"] == [mavlink.MAV_RESULT_DENIED]
+    assert any(m.get_type() == "STATUSTEXT" for m in msgs)
+    assert {ep.name: dict(t.interval_us) for ep, t in h.link.streams.tables.items()} == before
+
+
+def test_set_mode_numbers_that_are_not_integers_are_denied(h):
+    h.on_ground()
+    h.send(_command(h, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1))
+    h.send(_command(h, mavlink.MAV_CMD_DO_SET_MODE, 1, 4, 2.5))
+    assert [a.result for a in h.received(kinds={"COMMAND_ACK"})][-1] == mavlink.MAV_RESULT_DENIED
+    assert h.stack.state == State.ARMED
