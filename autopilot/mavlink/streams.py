@@ -1,9 +1,10 @@
 """Message streams ("Message Interval" and the deprecated "Data streams" of mavlink.io).
 
-Each endpoint has its own table of stream intervals [us of sim time], DEFAULT_STREAMS_US at first;
-`step(t_us)` (once a control step) queues every message that is due at that sim time, so a flight
+Each endpoint has a shared table of stream intervals [us of sim time], DEFAULT_STREAMS_US at first;
+a peer's stream request (SET_MESSAGE_INTERVAL, REQUEST_DATA_STREAM) gives that peer a table and a
+channel of its own (transport.py), so it changes the requester's streams only. `step(t_us)` (once a control step) queues every message that is due at that sim time, so a flight
 at 50x real time looks to a script like one in real time. SET_MESSAGE_INTERVAL (param1 message id,
-param2 interval us: -1 off, 0 default; param7 = 2 every endpoint, else the requester's),
+param2 interval us: -1 off, 0 default; param7 = 2 everyone's, else the requester's),
 GET_MESSAGE_INTERVAL (answered MESSAGE_INTERVAL: -1 off, 0 not available), REQUEST_MESSAGE (param7
 0/1 the requester, 2 every endpoint) and REQUEST_DATA_STREAM (a group of streams at req_message_rate
 Hz of sim time, as ArduPilot; MAVProxy and Mission Planner send it) change or use the tables.
@@ -11,7 +12,7 @@ Without a running simulation a HEARTBEAT still goes out once a second of wall ti
 """
 from __future__ import annotations
 
-import math
+import weakref
 
 from pymavlink.dialects.v20 import common as mavlink
 
@@ -19,7 +20,7 @@ from ..commander import Refused
 from .messages import VehicleMessages
 from .outcome import Outcome
 from .validation import integer
-from .transport import OUTBOX_MAX_BYTES, Endpoint, Reply, Transport
+from .transport import Channel, Endpoint, Reply, Transport
 
 MIN_STREAM_INTERVAL_US = 1000
 IDLE_HEARTBEAT_S = 1.0
@@ -60,6 +61,13 @@ class StreamTable:
         self.next_due_us: dict[int, int] = {}
         self.next_any_due_us = 0
 
+    def copy(self) -> "StreamTable":
+        other = StreamTable()
+        other.interval_us = dict(self.interval_us)
+        other.next_due_us = dict(self.next_due_us)
+        other.next_any_due_us = self.next_any_due_us
+        return other
+
     def set(self, msg_id: int, interval_us: int) -> None:
         """interval_us > 0, or -1 for off; the message is due at once."""
         self.interval_us[msg_id] = interval_us
@@ -73,44 +81,62 @@ class Streams:
     def __init__(self, transport: Transport, messages: VehicleMessages):
         self.transport = transport
         self.messages = messages
-        self.tables = {ep: StreamTable() for ep in transport.endpoints}
+        # one table per channel: an endpoint's shared one, and one per peer that asked for its own streams
+        self.tables: weakref.WeakKeyDictionary[Channel, StreamTable] = weakref.WeakKeyDictionary(
+            {ep.shared: StreamTable() for ep in transport.endpoints})
         self._next_any_due_us = 0
         self._idle_heartbeat_s = 0.0
 
+    def table_of(self, ep: Endpoint, addr) -> StreamTable:
+        """The stream table whose messages addr receives."""
+        return self.tables[ep.channel_of(addr)]
+
+    def own_table(self, reply: Reply) -> StreamTable:
+        """The requester's own stream table: a stream request changes the requester's streams only. Made on the
+        first request, as a copy of the shared table (what the requester received until then)."""
+        ep = reply.endpoint
+        ch = ep.own_channel(reply.addr)
+        table = self.tables.get(ch)
+        if table is None:
+            table = self.tables[ch] = self.tables[ep.shared].copy()
+        return table
+
     # ---- the control step and idle time ---------------------------------------------------------
     def step(self, t_us: int, now: float) -> None:
-        """Queue every message due at sim time t_us on every endpoint (one build of each message per step)."""
+        """Queue every message due at sim time t_us on every channel (one build of each message per step)."""
         if t_us < self._next_any_due_us:
             return
         cache = {}
         transport = self.transport
-        for ep, table in self.tables.items():
-            if t_us < table.next_any_due_us:
-                continue
-            batch = bytearray()
-            nxt = _FAR_FUTURE_US
-            next_due = table.next_due_us
-            for msg_id, interval in table.interval_us.items():
-                if interval <= 0:
-                    continue
-                due = next_due.get(msg_id, 0)
-                if t_us >= due:
-                    if msg_id in cache:
-                        msg = cache[msg_id]
-                    else:
-                        msg = cache[msg_id] = self.messages.build(msg_id)
-                    if msg is not None:
-                        batch += transport.encode(ep, msg)
-                    # a stream that fell behind by a whole interval restarts from now instead of bursting
-                    due = t_us + interval if t_us - due >= interval else due + interval
-                    next_due[msg_id] = due
-                nxt = min(nxt, due)
-            table.next_any_due_us = nxt
-            if batch:
-                ep.outbox += batch
-                if len(ep.outbox) >= OUTBOX_MAX_BYTES:
-                    transport.flush_endpoint(ep, now)
-        self._next_any_due_us = min(t.next_any_due_us for t in self.tables.values())
+        tables = self.tables
+        next_any = _FAR_FUTURE_US
+        for ep in transport.endpoints:
+            for ch in ep.channels:
+                table = tables[ch]
+                if t_us >= table.next_any_due_us:
+                    batch = bytearray()
+                    nxt = _FAR_FUTURE_US
+                    next_due = table.next_due_us
+                    for msg_id, interval in table.interval_us.items():
+                        if interval <= 0:
+                            continue
+                        due = next_due.get(msg_id, 0)
+                        if t_us >= due:
+                            if msg_id in cache:
+                                msg = cache[msg_id]
+                            else:
+                                msg = cache[msg_id] = self.messages.build(msg_id)
+                            if msg is not None:
+                                batch += transport.encode(ch, msg)
+                            # a stream that fell behind by a whole interval restarts from now instead of bursting
+                            due = t_us + interval if t_us - due >= interval else due + interval
+                            next_due[msg_id] = due
+                        nxt = min(nxt, due)
+                    table.next_any_due_us = nxt
+                    if batch:
+                        transport.queue_bytes(ep, ch, batch)
+                next_any = min(next_any, table.next_any_due_us)
+        self._next_any_due_us = next_any
 
     def idle(self, now: float) -> None:
         """Without a running simulation, a HEARTBEAT once a second (wall clock)."""
@@ -123,17 +149,18 @@ class Streams:
 
     # ---- REQUEST_DATA_STREAM --------------------------------------------------------------------
     def handle(self, msg, reply: Reply, now: float) -> None:
-        """REQUEST_DATA_STREAM: the group's streams on the requester's endpoint at req_message_rate Hz of
-        sim time, or off (start_stop 0 or rate 0). MAV_DATA_STREAM_ALL = every group."""
+        """REQUEST_DATA_STREAM: the group's streams for the requester at req_message_rate Hz of sim time, or
+        off (start_stop 0 or rate 0). MAV_DATA_STREAM_ALL = every group."""
         if msg.req_stream_id == mavlink.MAV_DATA_STREAM_ALL:
             ids = [i for group in DATA_STREAM_GROUPS.values() for i in group]
         else:
             ids = list(DATA_STREAM_GROUPS.get(msg.req_stream_id, ()))
+        if not ids:
+            return
         on = msg.start_stop and msg.req_message_rate > 0
-        table = self.tables[reply.endpoint]
+        table = self.own_table(reply)
         for msg_id in ids:
             table.set(msg_id, max(int(1e6 / msg.req_message_rate), MIN_STREAM_INTERVAL_US) if on else -1)
-        table.next_any_due_us = 0
         self._changed()
 
     # ---- the commands of the message-interval protocol ------------------------------------------
@@ -151,26 +178,25 @@ class Streams:
             value = -1
         else:
             value = max(interval, MIN_STREAM_INTERVAL_US)
-        for ep, table in self.tables.items():
-            if every or ep is reply.endpoint:
-                table.set(msg_id, value)
+        for table in (list(self.tables.values()) if every else [self.own_table(reply)]):
+            table.set(msg_id, value)
         self._changed()
         return Outcome.ACCEPTED
 
-    def message_interval(self, ep: Endpoint, msg_id: int):
-        """MESSAGE_INTERVAL: the endpoint's interval, -1 when off, 0 when the message is not available."""
-        interval = self.tables[ep].interval_us.get(msg_id, 0)
+    def message_interval(self, reply: Reply, msg_id: int):
+        """MESSAGE_INTERVAL: the requester's interval, -1 when off, 0 when the message is not available."""
+        interval = self.table_of(reply.endpoint, reply.addr).interval_us.get(msg_id, 0)
         return self.transport.mav.message_interval_encode(max(msg_id, 0), -1 if interval < 0 else interval)
 
     def get_message_interval(self, p, reply: Reply) -> Outcome:
-        reply(self.message_interval(reply.endpoint, integer(p[0], "message interval request refused: message id")))
+        reply(self.message_interval(reply, integer(p[0], "message interval request refused: message id")))
         return Outcome.ACCEPTED
 
     def request_message(self, p, reply: Reply) -> Outcome:
         msg_id = integer(p[0], "message request refused: message id (param1)")
         every = integer(p[6], "message request refused: response target (param7)", default=0) == 2
         if msg_id == mavlink.MAVLINK_MSG_ID_MESSAGE_INTERVAL:
-            m = self.message_interval(reply.endpoint, integer(p[1], "message request refused: message id (param2)"))
+            m = self.message_interval(reply, integer(p[1], "message request refused: message id (param2)"))
         elif msg_id in ONE_SHOT_MESSAGES:
             m = self.messages.build(msg_id)
             if m is None:

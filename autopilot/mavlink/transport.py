@@ -5,11 +5,12 @@ Two endpoints after PX4 SITL (spider_link.contract.instance_ports): the ground-s
 known by its traffic: every address that sends a valid MAVLink message on an endpoint joins that
 endpoint's peers and receives its streams and broadcasts until it has been silent for
 PEER_TIMEOUT_S; the endpoint's default remote (14550 or 14540+i) always receives them. Garbage does
-not make a peer. Each endpoint has its own sequence numbers; frames queued on an endpoint go out
-together in one datagram per peer (MAVLink allows several frames a datagram), at the latest after
+not make a peer. Each endpoint has its own sequence numbers; frames queued on a channel go out
+together in one datagram per address (MAVLink allows several frames a datagram), at the latest after
 OUTBOX_MAX_AGE_S or when OUTBOX_MAX_BYTES have collected.
 
-No protocol lives here: `Transport.receive` yields parsed messages with the `Reply` that answers
+A peer that asks for streams of its own (streams.py) gets a channel of its own: its own outbox and
+sequence numbers, so one client's stream requests never change another's. No protocol lives here: `Transport.receive` yields parsed messages with the `Reply` that answers
 their sender, and the protocols (streams, commands, params, mission) decide what they mean. Times
 come from the injected clock (seconds, monotonic): the wall clock in the process, a fake one in tests.
 """
@@ -36,33 +37,62 @@ Fast = namedtuple("Fast", "cls values")      # a message the fast codec packs: i
 Extended = namedtuple("Extended", "msg extension")   # a pymavlink message plus extension bytes it lacks
 
 
+class Channel:
+    """Frames on their way to one or more addresses: an outbox and the sequence numbers they carry."""
+
+    __slots__ = ("outbox", "seq", "__weakref__")
+
+    def __init__(self, seq: int = 0):
+        self.outbox = bytearray()
+        self.seq = seq
+
+
 @dataclass
 class Peer:
-    """A ground station or API client, known by the address it sends from."""
+    """A ground station or API client, known by the address it sends from. It shares its endpoint's
+    channel until it asks for streams of its own (then `channel` is its own: its own rates and seq)."""
 
     addr: tuple[str, int]
     last_heard_s: float
+    channel: Channel | None = None
 
 
 class Endpoint:
-    """One UDP socket: its peers, its outbox and its sequence numbers."""
+    """One UDP socket: its peers and its channels (the shared one, and those of peers with streams of their own)."""
 
     def __init__(self, name: str, sock: socket.socket, default_remote: tuple[str, int]):
         self.name = name
         self.sock = sock
         self.default_remote = default_remote
         self.peers: dict[tuple[str, int], Peer] = {}
-        self.outbox = bytearray()
-        self.seq = 0
+        self.shared = Channel()
+        self.channels: list[Channel] = [self.shared]        # the shared one first
 
-    def targets(self, now: float) -> list[tuple[str, int]]:
-        """The default remote and every peer heard within PEER_TIMEOUT_S (older ones are forgotten)."""
-        out = [self.default_remote]
+    def channel_of(self, addr) -> Channel:
+        peer = self.peers.get(addr)
+        return peer.channel if peer is not None and peer.channel is not None else self.shared
+
+    def own_channel(self, addr) -> Channel:
+        """The peer's own channel, made on first use; its seq continues the shared one's (no jump at the switch)."""
+        peer = self.peers[addr]
+        if peer.channel is None:
+            peer.channel = Channel(self.shared.seq)
+            self.channels.append(peer.channel)
+        return peer.channel
+
+    def forget_silent(self, now: float) -> None:
+        """Peers silent for PEER_TIMEOUT_S are forgotten, with their own channels."""
         for addr, peer in list(self.peers.items()):
             if now - peer.last_heard_s > PEER_TIMEOUT_S:
                 del self.peers[addr]
-            elif addr != self.default_remote:
-                out.append(addr)
+                if peer.channel is not None:
+                    self.channels.remove(peer.channel)
+
+    def shared_targets(self) -> list[tuple[str, int]]:
+        """Who receives the shared channel: the default remote and every peer without its own channel."""
+        default = self.peers.get(self.default_remote)
+        out = [self.default_remote] if default is None or default.channel is None else []
+        out.extend(addr for addr, peer in self.peers.items() if peer.channel is None and addr != self.default_remote)
         return out
 
 
@@ -128,17 +158,17 @@ class Transport:
         return [ep.sock for ep in self.endpoints]
 
     # ---- encoding -------------------------------------------------------------------------------
-    def encode(self, ep: Endpoint, msg) -> bytes:
-        """Frame bytes of a message (pymavlink, Fast or Extended) with the endpoint's sequence number."""
+    def encode(self, ch: Channel, msg) -> bytes:
+        """Frame bytes of a message (pymavlink, Fast or Extended) with the channel's sequence number."""
         if isinstance(msg, Fast):
-            self._fast.seq = ep.seq
+            self._fast.seq = ch.seq
             data = self._fast.pack(msg.cls, *msg.values)
         elif isinstance(msg, Extended):
-            data = self._pack_extended(ep.seq, msg.msg, msg.extension)
+            data = self._pack_extended(ch.seq, msg.msg, msg.extension)
         else:
-            self.mav.seq = ep.seq
+            self.mav.seq = ch.seq
             data = msg.pack(self.mav)
-        ep.seq = (ep.seq + 1) & 0xFF
+        ch.seq = (ch.seq + 1) & 0xFF
         return data
 
     def _pack_extended(self, seq: int, msg, extension: bytes) -> bytes:
@@ -159,18 +189,16 @@ class Transport:
         return body + struct.pack("<H", crc16.mcrf4xx(body[1:] + bytes((msg.crc_extra,))))
 
     # ---- sending --------------------------------------------------------------------------------
-    def queue(self, ep: Endpoint, msg) -> None:
-        self.queue_bytes(ep, self.encode(ep, msg))
-
-    def queue_bytes(self, ep: Endpoint, data: bytes) -> None:
-        ep.outbox += data
-        if len(ep.outbox) >= OUTBOX_MAX_BYTES:
+    def queue_bytes(self, ep: Endpoint, ch: Channel, data: bytes) -> None:
+        ch.outbox += data
+        if len(ch.outbox) >= OUTBOX_MAX_BYTES:
             self.flush_endpoint(ep, self.clock())
 
     def broadcast(self, msg, now: bool = False) -> None:
-        """To every endpoint's peers, in order with the streams; now=True sends it at once."""
+        """To everyone on every endpoint, in order with the streams; now=True sends it at once."""
         for ep in self.endpoints:
-            self.queue(ep, msg)
+            for ch in ep.channels:
+                self.queue_bytes(ep, ch, self.encode(ch, msg))
         if now:
             self.flush()
 
@@ -179,9 +207,10 @@ class Transport:
         self.broadcast(self.mav.statustext_encode(severity, text.encode()[:50]), now=True)
 
     def send_reply(self, ep: Endpoint, addr, msg) -> None:
-        """To one address only, at once, after whatever was queued on its endpoint before it."""
+        """To one address only, at once, after whatever was queued for it before (so it never overtakes
+        the streams), with the sequence numbers of the channel it receives."""
         self.flush_endpoint(ep, self.clock())
-        self._sendto(ep, addr, self.encode(ep, msg))
+        self._sendto(ep, addr, self.encode(ep.channel_of(addr), msg))
 
     def _sendto(self, ep: Endpoint, addr, data: bytes) -> None:
         try:
@@ -190,14 +219,22 @@ class Transport:
             pass        # nobody listening yet: a ground station may come later
 
     def flush_endpoint(self, ep: Endpoint, now: float) -> None:
-        if ep.outbox:
-            data = bytes(ep.outbox)
-            ep.outbox.clear()
-            for addr in ep.targets(now):
+        ep.forget_silent(now)
+        shared = ep.shared
+        if shared.outbox:
+            data = bytes(shared.outbox)
+            shared.outbox.clear()
+            for addr in ep.shared_targets():
                 self._sendto(ep, addr, data)
+        for peer in ep.peers.values():
+            ch = peer.channel
+            if ch is not None and ch.outbox:
+                data = bytes(ch.outbox)
+                ch.outbox.clear()
+                self._sendto(ep, peer.addr, data)
 
     def flush(self) -> None:
-        """Send every endpoint's queued frames, one datagram per peer."""
+        """Send every channel's queued frames, one datagram per address."""
         now = self.clock()
         for ep in self.endpoints:
             self.flush_endpoint(ep, now)

@@ -360,6 +360,31 @@ def test_streams_run_at_sim_time_rates_and_a_peer_changes_only_its_own_endpoint(
     assert counts[GS_ADDR]["HEARTBEAT"] == counts[ground_station]["HEARTBEAT"] == 1
 
 
+def test_a_stream_request_changes_the_requester_s_streams_only(h):
+    other = mavlink.MAVLink(None, srcSystem=254, srcComponent=190)
+    h.send(other.heartbeat_encode(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0), addr=OTHER_ADDR,
+           mav=other)
+    h.send(h.gs.request_data_stream_encode(VEHICLE_SYS, VEHICLE_COMP, mavlink.MAV_DATA_STREAM_ALL, 0, 0))
+    counts = _stream_counts(h, 1_000_000, (GS_ADDR, OTHER_ADDR, ("127.0.0.1", 14540)))
+    assert "ATTITUDE" not in counts[GS_ADDR] and counts[GS_ADDR]["HEARTBEAT"] == 1    # all groups off, for it
+    assert counts[OTHER_ADDR]["ATTITUDE"] == counts[("127.0.0.1", 14540)]["ATTITUDE"] == 50
+    h.send(_command(h, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_ATTITUDE, 200_000, 0, 0, 0, 0, 2))
+    counts = _stream_counts(h, 1_000_000, (GS_ADDR, OTHER_ADDR))
+    assert counts[GS_ADDR]["ATTITUDE"] == counts[OTHER_ADDR]["ATTITUDE"] == 5             # param7 = 2: everyone's
+
+
+def test_replies_and_broadcasts_to_a_peer_with_its_own_streams_carry_its_own_consecutive_seq(h):
+    h.send(_command(h, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_ATTITUDE, 10_000))
+    h.transport.sent.clear()
+    for t_us in range(0, 100_000, 5000):
+        h.stack.update(t_us, np.zeros(12))
+        h.link.on_sim_step()
+    h.send(h.gs.param_request_read_encode(VEHICLE_SYS, VEHICLE_COMP, b"MIS_ACC_RAD", -1))
+    h.link.statustext("hello")
+    seqs = [m.get_seq() for m in h.received()]
+    assert len(seqs) > 10 and all((b - a) % 256 == 1 for a, b in zip(seqs, seqs[1:])), seqs
+
+
 def test_a_silent_peer_is_forgotten_after_the_peer_timeout(h):
     h.send(h.gs.heartbeat_encode(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0))
     assert GS_ADDR in h.transport.endpoints[1].peers
@@ -443,12 +468,12 @@ def test_a_force_code_that_is_not_an_integer_is_denied_and_does_not_disarm_in_fl
 @pytest.mark.parametrize("msg_id, interval", [(-0.9, 1000), (math.nan, 1000), (30.5, 1000), (30, 1000.5),
                                               (30, math.inf), (30, -2)])
 def test_message_interval_fields_that_are_not_integers_are_denied_and_change_nothing(h, msg_id, interval):
-    before = {ep.name: dict(t.interval_us) for ep, t in h.link.streams.tables.items()}
+    before = [dict(t.interval_us) for t in h.link.streams.tables.values()]
     h.send(_command(h, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, interval))
     msgs = h.received(kinds={"COMMAND_ACK", "STATUSTEXT"})
     assert [m.result for m in msgs if m.get_type() == "COMMAND_ACK"] == [mavlink.MAV_RESULT_DENIED]
     assert any(m.get_type() == "STATUSTEXT" for m in msgs)
-    assert {ep.name: dict(t.interval_us) for ep, t in h.link.streams.tables.items()} == before
+    assert [dict(t.interval_us) for t in h.link.streams.tables.values()] == before
 
 
 def test_set_mode_numbers_that_are_not_integers_are_denied(h):
