@@ -15,6 +15,7 @@ from spider_link.contract import instance_ports, system_id, validate_world_comma
 from .commander import FlightStack
 from .mavlink.ground_link import GroundLink
 from .mavlink.hil_client import HilClient
+from .mavlink.signing import TimestampStore, default_state_file, key_of_passphrase
 from .param_file import load_param_file
 from .params import LAW_NAMES, ParamError, ParamStore
 
@@ -54,6 +55,12 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--api-port", type=int, help="local port of the API link (default 14580+i)")
     ap.add_argument("--gcs-remote", type=int, help="ground station port (default 14550)")
     ap.add_argument("--api-remote", type=int, help="API client port (default 14540+i)")
+    ap.add_argument("--signing-key", metavar="PASSPHRASE", default=None,
+                    help="MAVLink 2 signing on the ground links: key = SHA-256 of PASSPHRASE (as MAVProxy's "
+                         "'signing setup'); unsigned messages but HEARTBEAT are refused")
+    ap.add_argument("--signing-state", metavar="FILE", default=None,
+                    help="where the signing timestamp persists across restarts "
+                         "(default $XDG_STATE_HOME/rolling-spider-sitl/signing-timestamp-i<i>)")
     ap.add_argument("--cpu", type=int, default=None,
                     help="pin the main (control) thread to this core, after the telemetry threads have started")
     ap.add_argument("--spin-us", type=float, default=0.0,
@@ -74,6 +81,11 @@ def main(argv=None) -> int:
     except (OSError, ValueError, ParamError) as exc:
         log(f"bad parameters: {exc}")
         return 2
+    try:
+        key = key_of_passphrase(args.signing_key) if args.signing_key is not None else None
+    except UnicodeEncodeError:
+        log("bad --signing-key: the passphrase must be ASCII (as MAVProxy's)")
+        return 2
     control_dt_us = int(round(1e6 / args.control_rate))
     stack = FlightStack(params, control_dt_us)
     hil = HilClient(args.hil_port or instance_ports(args.instance).hil, system_id(args.instance), log=log)
@@ -83,7 +95,8 @@ def main(argv=None) -> int:
         hil.send_world_command(command, validate_world_command(command, p))
     try:
         gcs = GroundLink(stack, args.instance, forward, args.gcs_port, args.api_port, args.gcs_remote, args.api_remote,
-                      log=log)
+                         log=log, signing_key=key, signing_store=TimestampStore(args.signing_state or
+                                                                               default_state_file(args.instance)))
     except OSError as exc:
         log(f"cannot bind the GCS link: {exc}")
         return 1
@@ -156,7 +169,7 @@ def main(argv=None) -> int:
     log(f"cpu {ru.ru_utime:.2f} s user, {ru.ru_stime:.2f} s system; "
         f"{ru.ru_nvcsw} voluntary, {ru.ru_nivcsw} involuntary context switches")
     log(f"exit: {hil.frames} frames, bad HIL frames {hil.bad_frames}, bad GCS frames {gcs.bad_frames}, "
-        f"GCS messages for another system {gcs.not_for_us}")
+        f"GCS messages for another system {gcs.not_for_us}, refused unsigned or badly signed {gcs.signing_refused}")
     gcs.close()
     hil.close()
     if tel:

@@ -7,6 +7,7 @@ A thin module that owns the sockets and talks only through the protocols:
     commands.py   COMMAND_LONG / COMMAND_INT, retry cache, SET_MODE
     params.py     PARAM_REQUEST_LIST / READ / SET
     mission.py    upload, download, clear, current item, plan ids
+    signing.py    MAVLink 2 signing: keys, timestamps, SETUP_SIGNING
     messages.py   the telemetry messages, built from the flight stack
 
 Each protocol has `handle(msg, reply, now)`; those with timers have `tick(now)`; `now` comes from
@@ -39,6 +40,7 @@ from .health import SimulatorWatch
 from .messages import VehicleMessages
 from .mission import MissionProtocol
 from .params import ParamProtocol
+from .signing import SigningProtocol, TimestampStore, start_timestamp
 from .streams import Streams
 from .transport import Reply, Transport
 
@@ -55,9 +57,11 @@ class GroundLink:
     def __init__(self, stack: FlightStack, instance: int, forward_world: Callable[[int, tuple], None],
                  gcs_port: int | None = None, api_port: int | None = None, gcs_remote: int | None = None,
                  api_remote: int | None = None, host: str = LOOPBACK, log: Callable[[str], None] | None = None,
-                 clock: Callable[[], float] = time.monotonic, transport_class: type[Transport] = Transport):
+                 clock: Callable[[], float] = time.monotonic, transport_class: type[Transport] = Transport,
+                 signing_key: bytes | None = None, signing_store: TimestampStore | None = None):
         """forward_world(command, params) sends a USER_1/USER_2 to the simulator (raises ValueError if refused).
-        clock: seconds, monotonic; transport_class: Transport, or a subclass without sockets (tests)."""
+        clock: seconds, monotonic; transport_class: Transport, or a subclass without sockets (tests);
+        signing_key: sign and require signatures (signing.py); signing_store: where the timestamp persists."""
         ports = instance_ports(instance)
         self.stack = stack
         self.sysid = system_id(instance)
@@ -76,9 +80,13 @@ class GroundLink:
         self.params = ParamProtocol(stack, self.transport)
         self.commands = CommandProtocol(stack, self.transport, self.messages, self.streams, self.mission, self.watch,
                                         forward_world)
+        self.signing = SigningProtocol(self.transport, signing_store)
+        if signing_key is not None:
+            self.transport.enable_signing(signing_key, start_timestamp(signing_store))
         self.not_for_us = 0          # messages a protocol handles, addressed to another system or component
         self._timed = (self.mission, self.params, self.commands)
-        self._dispatch = {kind: proto for proto in (self.streams, self.commands, self.params, self.mission)
+        self._dispatch = {kind: proto for proto in (self.streams, self.commands, self.params, self.mission,
+                                                    self.signing)
                           for kind in proto.handles}
 
     @property
@@ -166,5 +174,10 @@ class GroundLink:
         tc = getattr(msg, "target_component", 0)          # SET_MODE has none
         return tc == 0 or tc == self.compid or (kind.startswith("MISSION_") and tc == mavlink.MAV_COMP_ID_MISSIONPLANNER)
 
+    @property
+    def signing_refused(self) -> int:
+        return self.transport.signing_refused
+
     def close(self) -> None:
+        self.signing.save()
         self.transport.close()

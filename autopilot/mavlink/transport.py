@@ -16,6 +16,7 @@ come from the injected clock (seconds, monotonic): the wall clock in the process
 """
 from __future__ import annotations
 
+import hashlib
 import socket
 import struct
 from collections import namedtuple
@@ -27,14 +28,39 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from spider_link.fastlink import STREAM_MESSAGES, FastLink
 
+from .signing import allow_unsigned
+
 OUTBOX_MAX_BYTES = 1200      # one datagram stays below a 1500-byte MTU
 OUTBOX_MAX_AGE_S = 0.002     # a queued frame waits at most this long
 PEER_TIMEOUT_S = 5.0         # a peer silent this long (5 heartbeats at 1 Hz) stops receiving streams
 BAD_FRAME_LOG_FIRST = 10     # bad input is logged this many times, then every 1000th
+REPLAY_WINDOW_10US = 6_000_000   # signing: a new stream may start at most 60 s behind our timestamp (the spec's)
 _HEADER_V2 = struct.Struct("<BBBBBBBHB")
 
 Fast = namedtuple("Fast", "cls values")      # a message the fast codec packs: its class and field values
 Extended = namedtuple("Extended", "msg extension")   # a pymavlink message plus extension bytes it lacks
+
+
+class _Parser(mavlink.MAVLink):
+    """pymavlink's parser with the signature checked before the timestamp: pymavlink records a stream's
+    timestamp before it compares signatures, so one forged frame with a future timestamp would make
+    every genuine frame of that stream look replayed."""
+
+    def check_signature(self, msgbuf: bytearray, srcSystem: int, srcComponent: int) -> bool:
+        sig = self.signing
+        if hashlib.sha256(sig.secret_key + bytes(msgbuf[:-6])).digest()[:6] != bytes(msgbuf[-6:]):
+            return False
+        tlow, thigh = self.mav_sign_unpacker.unpack(msgbuf[-12:-6])
+        timestamp = tlow + (thigh << 32)
+        stream = (msgbuf[-13], srcSystem, srcComponent)
+        last = sig.stream_timestamps.get(stream)
+        if last is not None and timestamp <= last:
+            return False                                  # replayed, or out of order
+        if last is None and timestamp + REPLAY_WINDOW_10US < sig.timestamp:
+            return False                                  # a new stream that starts too far back
+        sig.stream_timestamps[stream] = timestamp
+        sig.timestamp = max(sig.timestamp, timestamp)
+        return True
 
 
 class Channel:
@@ -81,9 +107,10 @@ class Endpoint:
         return peer.channel
 
     def forget_silent(self, now: float) -> None:
-        """Peers silent for PEER_TIMEOUT_S are forgotten, with their own channels."""
+        """Peers silent for PEER_TIMEOUT_S are forgotten, with their own channels; the default remote, which
+        always receives, keeps its own (a script that never sends HEARTBEAT keeps the rates it asked for)."""
         for addr, peer in list(self.peers.items()):
-            if now - peer.last_heard_s > PEER_TIMEOUT_S:
+            if now - peer.last_heard_s > PEER_TIMEOUT_S and addr != self.default_remote:
                 del self.peers[addr]
                 if peer.channel is not None:
                     self.channels.remove(peer.channel)
@@ -130,7 +157,7 @@ class Transport:
         self.clock = clock
         self.log = log
         self.mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=compid)
-        self._rx = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+        self._rx = _Parser(None, srcSystem=sysid, srcComponent=compid)
         self._rx.robust_parsing = True
         self._fast = FastLink(sysid, compid, STREAM_MESSAGES)
         self.endpoints: list[Endpoint] = []
@@ -141,6 +168,7 @@ class Transport:
             self.close()
             raise
         self.bad_frames = 0
+        self.signing_refused = 0       # unsigned (but HEARTBEAT), badly signed or replayed messages, with a key
         self._last_flush_s = 0.0
 
     @staticmethod
@@ -158,11 +186,48 @@ class Transport:
         return [ep.sock for ep in self.endpoints]
 
     # ---- encoding -------------------------------------------------------------------------------
+    # ---- signing --------------------------------------------------------------------------------
+    @property
+    def signing(self) -> bool:
+        return self.mav.signing.sign_outgoing
+
+    def enable_signing(self, key: bytes, timestamp: int) -> None:
+        """Sign every frame sent; act only on signed messages (signing.py has the rules)."""
+        sig = self.mav.signing
+        sig.secret_key = bytes(key)
+        sig.sign_outgoing = True
+        sig.allow_unsigned_callback = allow_unsigned
+        sig.link_id = 0
+        sig.timestamp = max(sig.timestamp, int(timestamp))
+        sig.stream_timestamps.clear()
+        self._rx.signing = sig                 # one state: what we hear moves the timestamp we send with
+
+    def disable_signing(self) -> None:
+        sig = self.mav.signing
+        sig.secret_key = None
+        sig.sign_outgoing = False
+        sig.allow_unsigned_callback = None
+
+    def signing_timestamp(self) -> int:
+        return self.mav.signing.timestamp
+
+    def _sign(self, frame: bytes) -> bytes:
+        """frame (header with the signed flag, payload, CRC) followed by its 13-byte signature."""
+        sig = self.mav.signing
+        tail = struct.pack("<BQ", sig.link_id, sig.timestamp)[:7]
+        sig.timestamp += 1
+        return frame + tail + hashlib.sha256(sig.secret_key + frame + tail).digest()[:6]
+
+    # ---- encoding -------------------------------------------------------------------------------
     def encode(self, ch: Channel, msg) -> bytes:
         """Frame bytes of a message (pymavlink, Fast or Extended) with the channel's sequence number."""
         if isinstance(msg, Fast):
-            self._fast.seq = ch.seq
-            data = self._fast.pack(msg.cls, *msg.values)
+            if self.mav.signing.sign_outgoing:          # the fast codec does not sign: pymavlink does
+                self.mav.seq = ch.seq
+                data = msg.cls(*msg.values).pack(self.mav)
+            else:
+                self._fast.seq = ch.seq
+                data = self._fast.pack(msg.cls, *msg.values)
         elif isinstance(msg, Extended):
             data = self._pack_extended(ch.seq, msg.msg, msg.extension)
         else:
@@ -184,9 +249,12 @@ class Transport:
         while n > 1 and payload[n - 1] == 0:
             n -= 1
         mid = msg.id
-        head = _HEADER_V2.pack(0xFD, n, 0, 0, seq, self.sysid, self.compid, mid & 0xFFFF, mid >> 16)
+        signed = self.mav.signing.sign_outgoing
+        incompat = mavlink.MAVLINK_IFLAG_SIGNED if signed else 0
+        head = _HEADER_V2.pack(0xFD, n, incompat, 0, seq, self.sysid, self.compid, mid & 0xFFFF, mid >> 16)
         body = head + payload[:n]
-        return body + struct.pack("<H", crc16.mcrf4xx(body[1:] + bytes((msg.crc_extra,))))
+        frame = body + struct.pack("<H", crc16.mcrf4xx(body[1:] + bytes((msg.crc_extra,))))
+        return self._sign(frame) if signed else frame
 
     # ---- sending --------------------------------------------------------------------------------
     def queue_bytes(self, ep: Endpoint, ch: Channel, data: bytes) -> None:
@@ -261,7 +329,14 @@ class Transport:
                 data, addr = received
                 for msg in self._parse_datagram(data, ep, addr):
                     if msg.get_type() == "BAD_DATA":
-                        self.bad(f"bad MAVLink data on {ep.name} link: {getattr(msg, 'reason', '')}")
+                        reason = getattr(msg, "reason", "")
+                        if reason == "Invalid signature":
+                            self.signing_refused += 1
+                            if self.signing_refused <= BAD_FRAME_LOG_FIRST or self.signing_refused % 1000 == 0:
+                                self.log(f"message refused on {ep.name} link from {addr}: unsigned, wrongly "
+                                         f"signed or replayed ({self.signing_refused} so far)")
+                        else:
+                            self.bad(f"bad MAVLink data on {ep.name} link: {reason}")
                         continue
                     sysid, compid = msg.get_srcSystem(), msg.get_srcComponent()
                     if sysid == self.sysid and compid == self.compid:

@@ -15,6 +15,7 @@ from autopilot.mavlink.commands import CMD_RETRY_WINDOW_S
 from autopilot.mavlink.ground_link import GroundLink
 from autopilot.mavlink.mission import ITEM_RETRIES, ITEM_TIMEOUT_S, MISSION_CAPACITY, MissionState
 from autopilot.mavlink.params import PARAM_BURST, PARAM_BURST_GAP_S, ParamState
+from autopilot.mavlink.signing import TimestampStore, key_of_passphrase, wall_timestamp
 from autopilot.mavlink.streams import DEFAULT_STREAMS_US
 from autopilot.mavlink.transport import PEER_TIMEOUT_S, Transport
 from autopilot.params import PARAM_SPECS
@@ -482,3 +483,103 @@ def test_set_mode_numbers_that_are_not_integers_are_denied(h):
     h.send(_command(h, mavlink.MAV_CMD_DO_SET_MODE, 1, 4, 2.5))
     assert [a.result for a in h.received(kinds={"COMMAND_ACK"})][-1] == mavlink.MAV_RESULT_DENIED
     assert h.stack.state == State.ARMED
+
+
+# ---- signing -----------------------------------------------------------------------------------
+
+def _signer(key: bytes, sysid: int = GS_SYS, link_id: int = 1):
+    mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=GS_COMP)
+    mav.signing.secret_key = key
+    mav.signing.sign_outgoing = True
+    mav.signing.link_id = link_id
+    mav.signing.timestamp = wall_timestamp()
+    return mav
+
+
+def _verifier(key: bytes):
+    mav = mavlink.MAVLink(None)
+    mav.signing.secret_key = key           # no allow_unsigned callback: only valid signatures decode
+    return mav
+
+
+def _keyed(tmp_path, passphrase="correct horse") -> Harness:
+    h = Harness()
+    h.link.close()
+    key = key_of_passphrase(passphrase)
+    h.link = GroundLink(h.stack, 0, h._forward, clock=h.clock, transport_class=RecordingTransport,
+                        log=lambda text: None, signing_key=key, signing_store=TimestampStore(tmp_path / "ts"))
+    h.transport = h.link.transport
+    return h
+
+
+def test_with_a_key_only_validly_signed_fresh_messages_are_acted_on(tmp_path):
+    h = _keyed(tmp_path)
+    key = key_of_passphrase("correct horse")
+    signed = _signer(key)
+    h.send(_command(h, MAV_CMD_USER_1, 0.1, 0, 0, 1))                               # unsigned
+    h.send(_command(h, MAV_CMD_USER_1, 0.1, 0, 0, 1), mav=_signer(key_of_passphrase("wrong")))
+    frame = _command(h, MAV_CMD_USER_1, 0.2, 0, 0, 1).pack(signed)
+    for _ in range(2):                                                              # the second is a replay
+        h.transport.inbox.append(("api", frame, GS_ADDR))
+        h.link.poll()
+    assert [round(p[0], 3) for _, p in h.world] == [0.2]
+    assert h.link.signing_refused == 3
+    old = _signer(key, link_id=7)
+    old.signing.timestamp -= 120 * 100_000                                          # a new stream 2 min behind
+    h.send(_command(h, MAV_CMD_USER_1, 0.3, 0, 0, 1), mav=old)
+    assert len(h.world) == 1 and h.link.signing_refused == 4
+
+
+def test_with_a_key_an_unsigned_heartbeat_makes_a_peer_and_what_is_sent_is_signed(tmp_path):
+    h = _keyed(tmp_path)
+    h.send(h.gs.heartbeat_encode(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0))
+    assert GS_ADDR in h.transport.endpoints[1].peers and h.link.signing_refused == 0
+    h.send(_command(h, MAV_CMD_USER_1, 0.1, 0, 0, 1), mav=_signer(key_of_passphrase("correct horse")))
+    for t_us in range(0, 20_000, 5000):                                  # the streams, Fast-packed unsigned
+        h.stack.update(t_us, np.zeros(12))
+        h.link.on_sim_step()
+    h.transport.flush()
+    h.send(h.gs.mission_request_list_encode(VEHICLE_SYS, VEHICLE_COMP, 0),
+           mav=_signer(key_of_passphrase("correct horse"), link_id=2))      # answered with an Extended COUNT
+    datagrams = [d for _, to, d in h.transport.sent if to == GS_ADDR]
+    verifier = _verifier(key_of_passphrase("correct horse"))
+    kinds = {m.get_type() for d in datagrams for m in verifier.parse_buffer(d) or []}
+    assert {"COMMAND_ACK", "MISSION_COUNT", "ATTITUDE", "HEARTBEAT"} <= kinds and "BAD_DATA" not in kinds, kinds
+    assert verifier.signing.goodsig_count >= 2 and verifier.signing.badsig_count == 0
+
+
+def test_setup_signing_sets_a_key_and_an_all_zero_one_turns_signing_off(h):
+    key = key_of_passphrase("on the wire")
+    h.send(h.gs.setup_signing_encode(VEHICLE_SYS, VEHICLE_COMP, list(key), wall_timestamp()))
+    assert h.transport.signing
+    h.send(_command(h, MAV_CMD_USER_1, 0.1, 0, 0, 1))
+    assert h.world == [] and h.link.signing_refused == 1
+    signed = _signer(key)
+    h.send(_command(h, MAV_CMD_USER_1, 0.1, 0, 0, 1), mav=signed)
+    assert len(h.world) == 1
+    h.send(h.gs.setup_signing_encode(VEHICLE_SYS, VEHICLE_COMP, [0] * 32, 0), mav=signed)
+    assert not h.transport.signing
+    h.send(_command(h, MAV_CMD_USER_1, 0.2, 0, 0, 1))
+    assert len(h.world) == 2
+
+
+def test_the_signing_timestamp_persists_across_restarts(tmp_path):
+    store = TimestampStore(tmp_path / "ts")
+    store.save(wall_timestamp() + 10_000_000)                 # 100 s ahead of the wall clock
+    first = _keyed(tmp_path)
+    assert first.transport.signing_timestamp() > store.load()
+    first.link.statustext("x")
+    used = first.transport.signing_timestamp()
+    first.link.close()
+    assert store.load() == used
+    second = _keyed(tmp_path)
+    assert second.transport.signing_timestamp() > used
+
+
+def test_the_default_remote_keeps_the_rates_it_asked_for_when_it_falls_silent(h):
+    api_default = ("127.0.0.1", 14540)
+    h.send(_command(h, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_ATTITUDE, 100_000),
+           addr=api_default)
+    h.clock.advance(PEER_TIMEOUT_S + 1.0)
+    counts = _stream_counts(h, 1_000_000, (api_default,))
+    assert counts[api_default]["ATTITUDE"] == 10
