@@ -10,11 +10,12 @@ legacy MISSION_ITEM is accepted in answer to a request, and from then on the upl
 legacy MISSION_REQUEST (MAVProxy with wp_use_mission_int 0 works this way; MAVSDK refuses
 MISSION_REQUEST, so the vehicle never starts with it).
 
-Timeouts and retries ("Timeouts and Retries": default 1500 ms, mission items 250 ms, at most 5
-retries), run by `tick(now)`: an item request is re-sent after ITEM_TIMEOUT_S without the item, at
-most ITEM_RETRIES times; the upload is then cancelled with MISSION_ACK OPERATION_CANCELLED and the
-old mission kept. 250 ms x (1 + 5) = 1.5 s, the default timeout, from the last item heard to the
-cancel. A MISSION_ACK error from the uploader during an upload cancels it ("Canceling
+Timeouts and retries, run by `tick(now)`: an item request is re-sent every ITEM_TIMEOUT_S (250 ms,
+"Timeouts and Retries") until the item arrives, for as long as the uploader is alive: the upload is
+cancelled with MISSION_ACK OPERATION_CANCELLED (old mission kept) only when nothing at all (no item,
+no HEARTBEAT) has been heard from the uploader for UPLOAD_SILENCE_S. The spec's "at most 5 retries"
+(1.5 s) made a long upload through a lossy link fail although both ends were working (issue 10: a
+200-item mission at 30 % loss failed 10 of 10); a dead uploader is still given up after 3 s. A MISSION_ACK error from the uploader during an upload cancels it ("Canceling
 Operations"): back to idle, old mission kept. (An ACCEPTED MISSION_ACK ends a download and leaves
 an upload alone.)
 
@@ -61,7 +62,7 @@ from .transport import Extended, Reply, Transport
 
 MISSION_CAPACITY = 512       # items; MISSION_COUNT above it is answered MAV_MISSION_NO_SPACE
 ITEM_TIMEOUT_S = 0.25        # re-request an item after this ...
-ITEM_RETRIES = 5             # ... at most this many times, then cancel the upload
+UPLOAD_SILENCE_S = 3.0       # ... until the uploader has been silent this long: then cancel the upload
 LOCAL_FRAMES = frozenset({mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_LOCAL_OFFSET_NED,
                           mavlink.MAV_FRAME_LOCAL_ENU, mavlink.MAV_FRAME_LOCAL_FRD, mavlink.MAV_FRAME_LOCAL_FLU})
 LOCAL_XY_SCALE = 1e4         # MISSION_ITEM_INT x, y of local frames: metres x 1e4
@@ -80,7 +81,6 @@ class Upload:
     count: int
     items: list = field(default_factory=list)
     last_request_s: float = 0.0
-    retries: int = 0
     use_int: bool = True         # ask with MISSION_REQUEST_INT (False after a legacy MISSION_ITEM)
 
 
@@ -139,18 +139,18 @@ class MissionProtocol:
         self._handlers[msg.get_type()](msg, reply, now)
 
     def tick(self, now: float) -> None:
-        """The upload's item timeout: re-request, or cancel after ITEM_RETRIES."""
+        """The upload's item timeout: re-request, or cancel once the uploader has been silent UPLOAD_SILENCE_S."""
         up = self.upload
         if up is None or now - up.last_request_s < ITEM_TIMEOUT_S:
             return
-        if up.retries >= ITEM_RETRIES:
+        peer = up.reply.endpoint.peers.get(up.reply.addr)
+        if peer is None or now - peer.last_heard_s >= UPLOAD_SILENCE_S:
             self.upload = None
             self.finished = None
             self.log(f"mission upload timed out at item {len(up.items)}; the old mission is kept")
             self._warn("mission upload timed out; old mission kept")
             self._ack(up.reply, mavlink.MAV_MISSION_OPERATION_CANCELLED)
             return
-        up.retries += 1
         self._request_next(now)
 
     # ---- what the other protocols and the streams need ------------------------------------------
@@ -275,7 +275,6 @@ class MissionProtocol:
             self._ack(reply, exc.mav_result)
             return
         up.items.append(item)
-        up.retries = 0
         if len(up.items) < up.count:
             self._request_next(now)
         else:

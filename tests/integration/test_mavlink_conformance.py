@@ -457,12 +457,12 @@ def test_out_of_order_and_duplicate_items_are_dropped_and_re_requested(client):
     assert close_items(stored(client), items)
 
 
-def test_upload_is_atomic_and_times_out_after_five_item_retries(client):
+def test_upload_is_atomic_and_times_out_when_the_uploader_falls_silent(client):
     """mission.md "Upload a Mission" ("A new mission should be fully uploaded and accepted before the old
-    mission is replaced") and "Timeouts and Retries" (default 1500 ms, mission items 250 ms, 5 retries, then
-    cancel and return to idle): the vehicle re-requests an item every 250 ms, 5 times, then sends MISSION_ACK
-    OPERATION_CANCELLED (1.5 s after the last item) and keeps the old mission, which is what a download in
-    the middle of the upload returns."""
+    mission is replaced") and "Timeouts and Retries" (mission items 250 ms, then cancel and return to idle;
+    issue 10: for as long as the uploader is alive, not 5 times): the vehicle re-requests an item every
+    250 ms, then, 3 s after it last heard the uploader, sends MISSION_ACK OPERATION_CANCELLED and keeps
+    the old mission, which is what a download in the middle of the upload returns."""
     old = mission(3, tag=0.1)
     assert upload(client, old)[0].type == mavlink.MAV_MISSION_ACCEPTED
     new = mission(4, tag=0.9)
@@ -472,8 +472,9 @@ def test_upload_is_atomic_and_times_out_after_five_item_retries(client):
     first = expect(client, "MISSION_REQUEST_INT", lambda m: m.seq == 1)
     t_first = time.monotonic()
     assert close_items(stored(client), old)               # mid-upload: the old mission is still the mission
+    t_silent = time.monotonic()                           # the download above was the client's last word
     times, end_ack = [], None
-    while time.monotonic() < t_first + 4.0 and end_ack is None:
+    while time.monotonic() < t_first + 8.0 and end_ack is None:
         m = client.pump(0.02)
         if m is None:
             continue
@@ -481,12 +482,12 @@ def test_upload_is_atomic_and_times_out_after_five_item_retries(client):
             assert m.seq == 1 and first.seq == 1
             times.append(time.monotonic() - t_first)
         elif m.get_type() == "MISSION_ACK":
-            end_ack = (m, time.monotonic() - t_first)
-    assert len(times) == 5, times
+            end_ack = (m, time.monotonic() - t_silent)
+    assert len(times) >= 8, times
     gaps = np.diff([0.0] + times)
     assert gaps.min() >= 0.2 and gaps.max() < 0.6, gaps
     assert end_ack is not None and end_ack[0].type == mavlink.MAV_MISSION_OPERATION_CANCELLED
-    assert 1.4 <= end_ack[1] <= 2.5, end_ack[1]
+    assert 2.9 <= end_ack[1] <= 4.0, end_ack[1]
     assert close_items(stored(client), old)
 
 

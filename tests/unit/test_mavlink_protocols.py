@@ -13,7 +13,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from autopilot.commander import FlightStack, State
 from autopilot.mavlink.commands import CMD_RETRY_WINDOW_S
 from autopilot.mavlink.ground_link import GroundLink
-from autopilot.mavlink.mission import ITEM_RETRIES, ITEM_TIMEOUT_S, MISSION_CAPACITY, MissionState
+from autopilot.mavlink.mission import ITEM_TIMEOUT_S, MISSION_CAPACITY, UPLOAD_SILENCE_S, MissionState
 from autopilot.mavlink.params import PARAM_BURST, PARAM_BURST_GAP_S, ParamState
 from autopilot.mavlink.signing import TimestampStore, key_of_passphrase, wall_timestamp
 from autopilot.mavlink.streams import DEFAULT_STREAMS_US
@@ -152,21 +152,22 @@ def test_upload_requests_each_item_then_replaces_the_mission_and_acks_with_a_pla
     assert h.link.mission.mission_id != 0
 
 
-def test_item_requests_are_repeated_every_250_ms_five_times_then_the_upload_is_cancelled(h):
+def test_item_requests_are_repeated_every_250_ms_until_the_uploader_is_silent_for_3_s(h):
     _upload(h, 2)
     old = list(h.stack.mission)
     h.received()
     h.send(h.gs.mission_count_encode(VEHICLE_SYS, VEHICLE_COMP, 4, 0))
     h.send(_item(h, 0))
     assert [r.seq for r in h.received(kinds={"MISSION_REQUEST_INT"})] == [0, 1]
-    for retry in range(ITEM_RETRIES):
+    repeats = round(UPLOAD_SILENCE_S / ITEM_TIMEOUT_S) - 1
+    for retry in range(repeats):
         h.tick(ITEM_TIMEOUT_S - 0.001)
         assert h.received(kinds={"MISSION_REQUEST_INT"}) == []          # not before 250 ms
         h.tick(0.001)
         assert [r.seq for r in h.received(kinds={"MISSION_REQUEST_INT"})] == [1], retry
     h.tick(ITEM_TIMEOUT_S - 0.001)
     assert h.link.mission.state == MissionState.UPLOADING
-    h.tick(0.001)                                                       # 1.5 s after the last item heard
+    h.tick(0.001)                                                       # 3 s after the uploader was last heard
     msgs = h.received(kinds={"MISSION_ACK", "MISSION_REQUEST_INT", "STATUSTEXT"})
     assert [(m.get_type(), getattr(m, "type", None)) for m in msgs if m.get_type() != "STATUSTEXT"] == \
         [("MISSION_ACK", mavlink.MAV_MISSION_OPERATION_CANCELLED)]
@@ -175,14 +176,15 @@ def test_item_requests_are_repeated_every_250_ms_five_times_then_the_upload_is_c
     assert h.stack.mission == old
 
 
-def test_an_item_that_arrives_restarts_the_retry_count(h):
-    h.send(h.gs.mission_count_encode(VEHICLE_SYS, VEHICLE_COMP, 3, 0))
-    for seq in range(3):
-        for _ in range(ITEM_RETRIES):                 # each item only after its last retry
-            h.tick(ITEM_TIMEOUT_S)
-        h.send(_item(h, seq))
+def test_an_uploader_that_is_alive_is_asked_again_for_as_long_as_it_takes(h):
+    h.send(h.gs.mission_count_encode(VEHICLE_SYS, VEHICLE_COMP, 2, 0))
+    for _ in range(int(4 * UPLOAD_SILENCE_S / ITEM_TIMEOUT_S)):       # its items lost, its heartbeats not
+        h.tick(ITEM_TIMEOUT_S)
+        h.send(h.gs.heartbeat_encode(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0))
+    assert h.link.mission.state == MissionState.UPLOADING
+    h.send(_item(h, 0))
+    h.send(_item(h, 1))
     assert [a.type for a in h.received(kinds={"MISSION_ACK"})] == [mavlink.MAV_MISSION_ACCEPTED]
-    assert len(h.stack.mission) == 3
 
 
 def test_out_of_order_and_duplicate_items_are_dropped_and_the_expected_one_re_requested(h):
