@@ -172,19 +172,3 @@ def validate_item(item: MissionItem) -> None:
     elif cmd == USER_2:
         for f, name in zip(("param1", "param2", "param3", "param4"), ("mass", "inertia", "thrust coeff", "torque coeff")):
             _check(item, f, SCALE_MIN, SCALE_MAX, f"{name} scale")
-
-
-def item_to_local_xyz(item: MissionItem) -> tuple[float, float, float] | None:
-    """Target (x north, y east, z down) in metres, NaN where the vehicle keeps its current value.
-
-    NAV_TAKEOFF gives (nan, nan, z): climb in place. NAV_LAND gives (x, y, nan) or all NaN for
-    "here": the descent, not a z, ends it. USER_1/USER_2 carry no position: None.
-    """
-    nan = math.nan
-    if item.command in (NAV_WAYPOINT, NAV_LOITER_TIME):
-        return (float(item.x), float(item.y), float(item.z))
-    if item.command == NAV_TAKEOFF:
-        return (nan, nan, float(item.z))
-    if item.command == NAV_LAND:
-        return (float(item.x), float(item.y), nan)
-    return None

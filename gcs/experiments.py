@@ -29,7 +29,6 @@ CASE_ORDER = ("altitude_step", "rangeability", "square", "perturbed_step", "pert
 class Experiment:
     name: str
     title: str
-    timeline: str
     mission: list[MissionItem]
     mission_path: Path
     perturbation: Perturbation
@@ -46,7 +45,7 @@ def load_experiment(path: str | Path) -> Experiment:
         raw = json.loads(path.read_text())
         mission_path = path.parent / raw["mission"]
         return Experiment(
-            name=raw["name"], title=raw["title"], timeline=raw.get("timeline", ""),
+            name=raw["name"], title=raw["title"],
             mission=load_mission(mission_path), mission_path=mission_path,
             perturbation=Perturbation(**raw.get("perturbation", {})),
             params=dict(raw.get("params", {})), variants=dict(raw.get("variants", {"default": {}})),

@@ -48,7 +48,6 @@ class LinkStats:
     frames: int = 0
     missed: int = 0
     stalls: int = 0
-    longest_wait_s: float = 0.0
     bad_frames: int = 0
     commands: int = 0
     first_frame_wall: float | None = None
@@ -269,7 +268,6 @@ class HilServer:
                                    f"{waited:.1f} s (--stall-timeout); giving up")
         waited = time.monotonic() - start
         self.waiting_s += waited
-        self.stats.longest_wait_s = max(self.stats.longest_wait_s, waited)
         if warned_at:
             self.log(f"lockstep resumed after {waited:.1f} s at t={t_us * 1e-6:.3f} s")
 

@@ -187,15 +187,3 @@ def initial_state(north_m: float = 0.0, east_m: float = 0.0, down_m: float = 0.0
     x = np.zeros(N_STATE)
     x[0], x[1], x[2], x[8] = north_m, east_m, down_m, yaw_rad
     return x
-
-
-def rotation_body_to_ned(phi: float, theta: float, psi: float) -> np.ndarray:
-    """R_e of eq. 2 (ZYX Euler), mapping body-frame vectors to NED."""
-    cf, sf = math.cos(phi), math.sin(phi)
-    ct, st = math.cos(theta), math.sin(theta)
-    cp, sp = math.cos(psi), math.sin(psi)
-    return np.array([
-        [ct * cp, cp * st * sf - cf * sp, sf * sp + cf * cp * st],
-        [ct * sp, cf * cp + st * sf * sp, cf * st * sp - cp * sf],
-        [-st, ct * sf, ct * cf],
-    ])

@@ -95,7 +95,3 @@ class VehicleParams:
         v[P_G] = self.gravity_m_s2
         v[P_GROUND] = 1.0 if self.ground else 0.0
         return v
-
-    def hover_command(self) -> float:
-        """Motor command that holds a level hover (all four rotors equal)."""
-        return self.mass_kg * self.gravity_m_s2 / (4.0 * self.k_thrust_n_s2 * MOTOR_CMD_TO_W2)

@@ -195,10 +195,6 @@ class TelemetryPublisher:
             self._session.close()
             atexit.unregister(self._atexit)
 
-    @property
-    def closed(self) -> bool:
-        return self._closed
-
     def __enter__(self):
         return self
 

@@ -54,10 +54,7 @@ class ScanState:
     channels: dict[int, Channel] = field(default_factory=dict)
     metadata: list[Metadata] = field(default_factory=list)
     chunks: int = 0
-    data_end: bool = False
-    footer: bool = False
     finalised: bool = False
-    statistics: Statistics | None = None
     truncated_at: int | None = None      # offset of the first record that is not all there
     error: str | None = None             # why the scan stopped early, if it did
 
@@ -154,19 +151,17 @@ def _scan(f, state: ScanState, keep=None) -> Iterator[Schema | Channel | Message
             state.truncated_at = pos
             return
         if isinstance(record, Footer):
-            state.footer = True
             state.finalised = f.read(8) == MAGIC
             if not state.finalised:
                 state.error = "footer not followed by the closing magic"
             return
         if isinstance(record, DataEnd):
-            state.data_end, in_summary = True, True
+            in_summary = True
             continue
         if isinstance(record, Header):
             state.header = record
             continue
         if isinstance(record, Statistics):
-            state.statistics = record
             continue
         if in_summary:
             continue                       # summary repeats schemas/channels: already known

@@ -266,11 +266,3 @@ def test_validate_item_accepts_edges_and_ignores_unused_fields():
         item(0, mi.USER_2, 0.5, 2.0, 1, 1, frame=mi.MAV_FRAME_MISSION),
     ]:
         validate_item(good)
-
-
-def test_item_to_local_xyz():
-    assert mi.item_to_local_xyz(item(0, mi.NAV_WAYPOINT, x=0.4, y=0.1)) == (0.4, 0.1, -1.0)
-    x, y, z = mi.item_to_local_xyz(item(0, mi.NAV_TAKEOFF, z=-1.0))
-    assert math.isnan(x) and math.isnan(y) and z == -1.0
-    assert math.isnan(mi.item_to_local_xyz(item(0, mi.NAV_LAND, x=0.2, y=0.3))[2])
-    assert mi.item_to_local_xyz(item(0, mi.USER_1)) is None

@@ -4,13 +4,31 @@ import math
 import numpy as np
 import pytest
 
-from sitl.rigid_body import initial_state, rotation_body_to_ned
+from sitl.rigid_body import initial_state
 from sitl.vehicle import ForceDisturbance, Vehicle
 from sitl.vehicle_params import (
     K_THRUST_N_S2, K_TORQUE_NM_S2, MOTOR_CMD_TO_W2, Perturbation, VehicleParams,
 )
 
-HOVER = VehicleParams().hover_command()
+
+def hover_command(p: VehicleParams) -> float:
+    """Motor command that holds a level hover (all four rotors equal)."""
+    return p.mass_kg * p.gravity_m_s2 / (4.0 * p.k_thrust_n_s2 * MOTOR_CMD_TO_W2)
+
+
+def rotation_body_to_ned(phi: float, theta: float, psi: float) -> np.ndarray:
+    """R_e of eq. 2 (ZYX Euler), mapping body-frame vectors to NED: the plant's kinematics, written out."""
+    cf, sf = math.cos(phi), math.sin(phi)
+    ct, st = math.cos(theta), math.sin(theta)
+    cp, sp = math.cos(psi), math.sin(psi)
+    return np.array([
+        [ct * cp, cp * st * sf - cf * sp, sf * sp + cf * cp * st],
+        [ct * sp, cf * cp + st * sf * sp, cf * st * sp - cp * sf],
+        [-st, ct * sf, ct * cf],
+    ])
+
+
+HOVER = hover_command(VehicleParams())
 
 
 def airborne(**kw) -> Vehicle:
