@@ -13,6 +13,7 @@ from spider_link.affinity import keep_helpers_off, pin_main_thread
 from spider_link.contract import instance_ports, system_id, validate_world_command
 
 from .commander import FlightStack
+from .failsafe import Failsafes
 from .mavlink.ground_link import GroundLink
 from .mavlink.hil_client import HilClient
 from .mavlink.signing import TimestampStore, default_state_file, key_of_passphrase
@@ -27,9 +28,16 @@ def log(msg: str) -> None:
     print(f"spider-autopilot: {msg}", file=sys.stderr, flush=True)
 
 
-def _fly_frames(frames, stack: FlightStack, gcs: GroundLink, hil: HilClient, tel=None) -> None:
-    """One control step per frame: update, telemetry, streams and world commands, then the actuators."""
+def _fly_frames(frames, stack: FlightStack, gcs: GroundLink, hil: HilClient, failsafes: Failsafes,
+                tel=None) -> None:
+    """One control step per frame: update, telemetry, streams and world commands, then the actuators.
+    A stale frame (its time does not advance) is answered with the command in force and not flown."""
     for t_us, meas in frames:
+        if not failsafes.sensor_frame(t_us):
+            if failsafes.stale_frames <= 10 or failsafes.stale_frames % 1000 == 0:
+                log(f"stale sensor frame t={t_us * 1e-6:.3f} s ({failsafes.stale_frames} so far): answered, not flown")
+            hil.send_actuators(t_us, stack.motor_cmd)
+            continue
         try:
             cmd = stack.update(t_us, meas)
             if tel:
@@ -88,6 +96,7 @@ def main(argv=None) -> int:
         return 2
     control_dt_us = int(round(1e6 / args.control_rate))
     stack = FlightStack(params, control_dt_us)
+    failsafes = Failsafes(stack)
     hil = HilClient(args.hil_port or instance_ports(args.instance).hil, system_id(args.instance), log=log)
 
     def forward(command, p):
@@ -96,7 +105,8 @@ def main(argv=None) -> int:
     try:
         gcs = GroundLink(stack, args.instance, forward, args.gcs_port, args.api_port, args.gcs_remote, args.api_remote,
                          log=log, signing_key=key, signing_store=TimestampStore(args.signing_state or
-                                                                               default_state_file(args.instance)))
+                                                                               default_state_file(args.instance)),
+                         failsafes=failsafes)
     except OSError as exc:
         log(f"cannot bind the GCS link: {exc}")
         return 1
@@ -139,7 +149,7 @@ def main(argv=None) -> int:
         # look at the ground links every GCS_POLL_INTERVAL_S; when they stop, fall back to the selector.
         frames = next_frames()
         while frames:
-            _fly_frames(frames, stack, gcs, hil, tel)     # a frame received is always answered
+            _fly_frames(frames, stack, gcs, hil, failsafes, tel)     # a frame received is always answered
             if not running:
                 break
             now = time.monotonic()
@@ -152,6 +162,10 @@ def main(argv=None) -> int:
         ready = sel.select(timeout=0.1)
         if not ready:
             hil.wake()
+            if gcs.watch.last_step_s is not None:
+                silence = failsafes.simulator_silent(time.monotonic() - gcs.watch.last_step_s)
+                if silence and tel:
+                    tel.commander_events(stack.time_us, stack)
             gcs.on_idle()
             gcs.poll()
             if tel:
@@ -164,12 +178,13 @@ def main(argv=None) -> int:
             else:
                 hil_ready = True
         if hil_ready:
-            _fly_frames(hil.receive(), stack, gcs, hil, tel)
+            _fly_frames(hil.receive(), stack, gcs, hil, failsafes, tel)
     ru = resource.getrusage(resource.RUSAGE_SELF)
     log(f"cpu {ru.ru_utime:.2f} s user, {ru.ru_stime:.2f} s system; "
         f"{ru.ru_nvcsw} voluntary, {ru.ru_nivcsw} involuntary context switches")
     log(f"exit: {hil.frames} frames, bad HIL frames {hil.bad_frames}, bad GCS frames {gcs.bad_frames}, "
-        f"GCS messages for another system {gcs.not_for_us}, refused unsigned or badly signed {gcs.signing_refused}")
+        f"GCS messages for another system {gcs.not_for_us}, refused unsigned or badly signed {gcs.signing_refused}, "
+        f"stale sensor frames {failsafes.stale_frames}, sensor losses {failsafes.sensor_losses}")
     gcs.close()
     hil.close()
     if tel:

@@ -34,6 +34,8 @@ AXIS_SUFFIXES = ("PID_KP", "PID_KI", "PID_KD", "PID_ILIM",
 AXIS_BLOCK = len(AXIS_SUFFIXES)
 
 LAW_PID, LAW_SMC, LAW_MASMC = 0, 1, 2
+# failsafe actions, PX4's codes (NAV_DLL_ACT): 0 disabled (continue), 1 hold, 3 land, 5 terminate
+FAILSAFE_CONTINUE, FAILSAFE_HOLD, FAILSAFE_LAND, FAILSAFE_TERMINATE = 0, 1, 3, 5
 LAW_NAMES = {"pid": LAW_PID, "smc": LAW_SMC, "masmc": LAW_MASMC}
 
 MAV_PARAM_TYPE_INT32 = 6
@@ -48,6 +50,7 @@ class ParamSpec:
     maximum: float
     description: str
     is_int: bool = False
+    choices: tuple[int, ...] | None = None     # an INT32 that takes only these values (an action code)
 
     @property
     def mav_type(self) -> int:
@@ -109,7 +112,15 @@ _GLOBAL_SPECS = (
     ParamSpec("MIS_TKO_ACC", 0.05, 0.01, 10.0, "takeoff complete when altitude error below [m]"),
     ParamSpec("MIS_LAND_SPD", 0.3, 0.05, 2.0, "landing descent speed [m/s]"),
     ParamSpec("COM_DISARM_LND", 1.0, 0.0, 30.0, "auto-disarm after landing [s] (0 = never)"),
-    ParamSpec("COM_LOST_TMO", 0.5, 0.05, 10.0, "HIL sensor loss failsafe timeout [s]"),
+    ParamSpec("COM_DL_LOSS_T", 10.0, 1.0, 3600.0,
+              "ground link lost after this long without a ground-station HEARTBEAT [s, sim and wall time]"),
+    ParamSpec("NAV_DLL_ACT", FAILSAFE_LAND, 0, FAILSAFE_LAND,
+              "ground link loss action: 0 continue, 1 hold, 3 land (PX4's codes)", True,
+              (FAILSAFE_CONTINUE, FAILSAFE_HOLD, FAILSAFE_LAND)),
+    ParamSpec("COM_LOST_TMO", 0.5, 0.05, 10.0, "HIL sensor loss: sensor frames missing this long [s, sim time]"),
+    ParamSpec("COM_SNS_LOSS_ACT", FAILSAFE_LAND, 0, FAILSAFE_TERMINATE,
+              "HIL sensor loss action: 0 continue, 3 land, 5 terminate (motors off)", True,
+              (FAILSAFE_CONTINUE, FAILSAFE_LAND, FAILSAFE_TERMINATE)),
 )
 
 
@@ -170,6 +181,8 @@ class ParamStore:
         if spec.is_int:
             if value != round(value):
                 raise ParamError(f"{name}: {value:g} is not an integer")
+            if spec.choices is not None and int(value) not in spec.choices:
+                raise ParamError(f"{name}: {value:g} is not one of {', '.join(map(str, spec.choices))}")
         self.values[i] = value
         return value
 

@@ -35,6 +35,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from spider_link.contract import LOOPBACK, instance_ports, system_id
 
 from ..commander import FlightStack
+from ..failsafe import Failsafes
 from .commands import CommandProtocol
 from .health import SimulatorWatch
 from .messages import VehicleMessages
@@ -58,10 +59,12 @@ class GroundLink:
                  gcs_port: int | None = None, api_port: int | None = None, gcs_remote: int | None = None,
                  api_remote: int | None = None, host: str = LOOPBACK, log: Callable[[str], None] | None = None,
                  clock: Callable[[], float] = time.monotonic, transport_class: type[Transport] = Transport,
-                 signing_key: bytes | None = None, signing_store: TimestampStore | None = None):
+                 signing_key: bytes | None = None, signing_store: TimestampStore | None = None,
+                 failsafes: Failsafes | None = None):
         """forward_world(command, params) sends a USER_1/USER_2 to the simulator (raises ValueError if refused).
         clock: seconds, monotonic; transport_class: Transport, or a subclass without sockets (tests);
-        signing_key: sign and require signatures (signing.py); signing_store: where the timestamp persists."""
+        signing_key: sign and require signatures (signing.py); signing_store: where the timestamp persists;
+        failsafes: told of every ground-station HEARTBEAT and checked each control step (failsafe.py)."""
         ports = instance_ports(instance)
         self.stack = stack
         self.sysid = system_id(instance)
@@ -69,6 +72,7 @@ class GroundLink:
         self.clock = clock
         self.log = log or _stderr_log
         self.forward_world = forward_world
+        self.failsafes = failsafes
         self.transport = transport_class(self.sysid, self.compid, [
             ("gcs", (host, gcs_port or ports.gcs_local), (host, gcs_remote or ports.gcs_remote)),
             ("api", (host, api_port or ports.api_local), (host, api_remote or ports.api)),
@@ -104,9 +108,9 @@ class GroundLink:
         """After each control step: the commander's events, the streams due at this sim time, the timers."""
         now = self.clock()
         self.watch.stepped(now)
-        if self.stack.events:
-            for ev in self.stack.drain_events():
-                self._on_event(ev)
+        if self.failsafes is not None:
+            self.failsafes.check_link(now)
+        self._drain_events()
         self.streams.step(self.stack.time_us, now)
         self.transport.flush_if_old(now)
         self._tick(now)
@@ -114,9 +118,15 @@ class GroundLink:
     def on_idle(self) -> None:
         """Without a running simulation: the 1 Hz heartbeat (wall clock), the timers."""
         now = self.clock()
+        self._drain_events()             # e.g. a failsafe's report of the simulator's silence
         self.streams.idle(now)
         self.transport.flush()
         self._tick(now)
+
+    def _drain_events(self) -> None:
+        if self.stack.events:
+            for ev in self.stack.drain_events():
+                self._on_event(ev)
 
     def _tick(self, now: float) -> None:
         for proto in self._timed:
@@ -138,6 +148,9 @@ class GroundLink:
             self.transport.broadcast(self.messages.heartbeat())
         elif ev.kind == "armed":
             self.statustext("armed" if ev.value else "disarmed")
+        elif ev.kind == "failsafe":
+            self.log(f"failsafe: {ev.value}")
+            self.statustext(ev.value, mavlink.MAV_SEVERITY_CRITICAL)
 
     # ---- receiving ------------------------------------------------------------------------------
     def poll(self) -> None:
@@ -153,6 +166,12 @@ class GroundLink:
         kind = msg.get_type()
         if _DEBUG and kind != "HEARTBEAT":
             self.log(f"rx {reply.endpoint.name} {reply.addr}: {msg}")
+        if kind == "HEARTBEAT":
+            # a ground station's keeps the ground link alive; with a key, only a signed one counts
+            if (self.failsafes is not None and msg.type == mavlink.MAV_TYPE_GCS
+                    and (msg.get_signed() or not self.transport.signing)):
+                self.failsafes.ground_heartbeat(self.clock())
+            return
         proto = self._dispatch.get(kind)
         if proto is None:
             return

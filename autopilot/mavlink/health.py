@@ -13,8 +13,9 @@ class SimulatorWatch:
     def stepped(self, now: float) -> None:
         self.last_step_s = now
 
-    def silent(self, now: float) -> bool:
-        return self.last_step_s is None or now - self.last_step_s > HIL_SILENT_S
+    def silent(self, now: float, limit_s: float = HIL_SILENT_S) -> bool:
+        """No control step (so no sensor frame) for longer than limit_s of wall time, or none yet."""
+        return self.last_step_s is None or now - self.last_step_s > limit_s
 
     def arming_problem(self, has_measurement: bool, now: float) -> str | None:
         """The link-level arming check (the commander checks sensor data and being on the ground)."""

@@ -126,7 +126,9 @@ class VehicleMessages:
                                              0, 0, 0, [1, 0, 0, 0], 0, 0, 0)
 
     def sys_status(self):
-        healthy = self.stack.measurement is not None and not self.watch.silent(self.clock())
+        # sensors unhealthy once frames have been missing for COM_LOST_TMO (the sensor-loss timeout)
+        healthy = self.stack.measurement is not None and \
+            not self.watch.silent(self.clock(), self.stack.params.get("COM_LOST_TMO"))
         health = _SENSORS if healthy else 0
         return self.mav.sys_status_encode(_SENSORS, _SENSORS, health, 0, 0, -1, -1, 0, 0, 0, 0, 0, 0)
 
