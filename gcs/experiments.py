@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass, field
+from importlib import resources
 from pathlib import Path
 
 import numpy as np
@@ -19,7 +20,7 @@ from sitl.vehicle_params import Perturbation
 from . import metrics
 from .mission_files import load_mission
 
-PAPER_DIR = Path(__file__).resolve().parent.parent / "missions" / "paper"
+PAPER_DIR = Path(str(resources.files("spider_missions") / "paper"))     # missions/paper, installed or not
 CONTROLLERS = ("masmc", "smc", "pid")
 CONTROLLER_LABELS = {"masmc": "MASMC", "smc": "SMC", "pid": "PID"}     # as tables and figures name them
 CASE_ORDER = ("altitude_step", "rangeability", "square", "perturbed_step", "perturbed_square", "disturbance")
