@@ -12,6 +12,8 @@ of base_mode tells DISARMED from ARMED:
     HOLD       AUTO(4) / LOITER(3)          holding the current reference
     LAND       AUTO(4) / LAND(6)            descending; on touchdown back to ARMED, then auto-disarm
 
+Every state change is one of `TRANSITIONS`; anything else is a bug and raises RuntimeError.
+
 `FlightStack.update(t_us, measurement)` is the whole autopilot for one control step: commander,
 mission executor, the cascade of Fig. 3 and the mixer. The autopilot process wraps it with the
 MAVLink links; the in-process runner calls it directly, so both fly the same code.
@@ -25,14 +27,17 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
+from spider_link.contract import (
+    PX4_MAIN_AUTO, PX4_SUB_LAND, PX4_SUB_LOITER, PX4_SUB_MISSION, PX4_SUB_READY, PX4_SUB_TAKEOFF,
+)
+from spider_link.contract import px4_custom_mode as _px4_custom_mode
+
 from . import cascade
+from .control.bumpless import bumpless_integrator
+from .control.laws import CS_INT, CS_KA, CS_OUT
 from .mission import MissionExecutor, WorldCommand
 from .mission_item import MAV_FRAME_LOCAL_NED, NAV_LAND, NAV_TAKEOFF, MissionItem
-from .control.laws import CS_BLOCK, CS_E, CS_EDOT, CS_INT, CS_KA, CS_OUT, CS_SAT
-from .params import (
-    AXES, AXIS_BLOCK, AXIS_SUFFIXES, LAW_MASMC, LAW_PID, LAW_SMC, P, PID_ILIM, PID_KD, PID_KI, PID_KP,
-    SMC_EPS, SMC_ETA, SMC_IBAND, SMC_ILIM, SMC_KD, SMC_KI, SMC_KP, SMC_PHI, ParamStore,
-)
+from .params import AXES, AXIS_BLOCK, AXIS_SUFFIXES, LAW_MASMC, LAW_PID, LAW_SMC, P, SMC_EPS, ParamStore
 
 MOTOR_IDLE_CMD = 10.0
 BUMPLESS_TAU_S = 0.2        # time constant of the per-axis command average a bumpless transfer matches
@@ -49,12 +54,31 @@ class State(enum.IntEnum):
     LAND = 5
 
 
-PX4_MAIN_AUTO = 4
-PX4_SUB = {State.DISARMED: 1, State.ARMED: 1, State.TAKEOFF: 2, State.MISSION: 4, State.HOLD: 3, State.LAND: 6}
+PX4_SUB = {State.DISARMED: PX4_SUB_READY, State.ARMED: PX4_SUB_READY, State.TAKEOFF: PX4_SUB_TAKEOFF,
+           State.MISSION: PX4_SUB_MISSION, State.HOLD: PX4_SUB_LOITER, State.LAND: PX4_SUB_LAND}
 
 
 def px4_custom_mode(state: State) -> int:
-    return (PX4_MAIN_AUTO << 16) | (PX4_SUB[state] << 24)
+    """HEARTBEAT.custom_mode of a commander state (main mode AUTO, sub mode per the table above)."""
+    return _px4_custom_mode(PX4_MAIN_AUTO, PX4_SUB[state])
+
+
+# Every state change the commander makes: from -> the states it may go to (a transition table, as
+# PX4's arming state machine keeps one); `_set_state` refuses any other. The comments say what makes each.
+TRANSITIONS: dict[State, frozenset[State]] = {
+    State.DISARMED: frozenset({State.ARMED}),                             # arm
+    State.ARMED: frozenset({State.DISARMED,                               # disarm, auto-disarm after landing
+                            State.TAKEOFF, State.MISSION}),               # takeoff, start_mission
+    State.TAKEOFF: frozenset({State.DISARMED,                             # disarm (force in flight)
+                              State.HOLD,                                 # takeoff altitude reached; hold
+                              State.LAND, State.MISSION}),                # land, start_mission
+    State.MISSION: frozenset({State.DISARMED, State.TAKEOFF, State.LAND,  # disarm, takeoff, land
+                              State.HOLD,                                 # hold; mission finished in the air
+                              State.ARMED}),                              # touchdown on the mission's NAV_LAND
+    State.HOLD: frozenset({State.DISARMED, State.TAKEOFF, State.MISSION, State.LAND}),
+    State.LAND: frozenset({State.DISARMED, State.TAKEOFF, State.MISSION, State.HOLD,
+                           State.ARMED}),                                 # touchdown
+}
 
 
 REFUSED_KINDS = ("temporarily_rejected", "denied", "failed")
@@ -91,45 +115,9 @@ _GAIN_OWNER = {f"{law}_{axis_name}_{gain}": (axis, _LAW_OF_PREFIX[law])
 
 @njit(cache=True)
 def _average_commands(avg: np.ndarray, cs: np.ndarray, alpha: float) -> None:
-    """One step of the per-axis exponential average of the laws' commands (cs[CS_OUT] of each axis)."""
+    """One step of the per-axis exponential average of the laws' commands (cs[axis, CS_OUT])."""
     for axis in range(avg.shape[0]):
-        avg[axis] += alpha * (cs[axis * CS_BLOCK + CS_OUT] - avg[axis])
-
-
-def _solve_surface(r: float, k: float, eta: float, phi: float) -> float:
-    """The s with k sw(s) + eta s = r (sw = sat(s/phi), or sgn(s) when phi = 0); the nearest s when none exists."""
-    if phi > 0.0:
-        slope = k / phi + eta
-        if slope > 0.0 and abs(r) <= slope * phi:
-            return r / slope
-        if eta > 0.0:
-            return (r - math.copysign(k, r)) / eta
-        return math.copysign(phi, r)
-    if abs(r) <= k or eta <= 0.0:
-        return 0.0
-    return (r - math.copysign(k, r)) / eta
-
-
-def _bumpless_integrator(law: int, g: np.ndarray, gbase: int, cs: np.ndarray, base: int, a: float) -> float:
-    """The integrator value with which `law` (gains g) gives the command a at the axis's last error and error
-    rate (FlightStack.set_param gives the formulas); the present value when the law has no integrator."""
-    e, e_dot = cs[base + CS_E], cs[base + CS_EDOT]
-    if law == LAW_PID:
-        ki, lim = g[gbase + PID_KI], g[gbase + PID_ILIM]
-        if ki <= 0.0:
-            return cs[base + CS_INT]
-        integral = (a - g[gbase + PID_KP] * e - g[gbase + PID_KD] * e_dot) / ki
-    else:
-        kp, ki, kd = g[gbase + SMC_KP], g[gbase + SMC_KI], g[gbase + SMC_KD]
-        lim = g[gbase + SMC_ILIM]
-        if ki <= 0.0:
-            return cs[base + CS_INT]
-        winding = cs[base + CS_SAT] * e > 0.0
-        i_dot = e if (abs(e) < g[gbase + SMC_IBAND] and not winding) else 0.0
-        k_sw = cs[base + CS_KA] if law == LAW_MASMC else g[gbase + SMC_EPS]
-        s = _solve_surface(kd * a - kp * e_dot - ki * i_dot, k_sw, g[gbase + SMC_ETA], g[gbase + SMC_PHI])
-        integral = (s - kp * e - kd * e_dot) / ki
-    return min(max(integral, -lim), lim)
+        avg[axis] += alpha * (cs[axis, CS_OUT] - avg[axis])
 
 
 def _single_item(command: int, z: float = math.nan) -> MissionItem:
@@ -245,7 +233,8 @@ class FlightStack:
 
         Bumpless transfer: when an axis's law (POS/ALT/ATT_CTRL) or one of the gains of its active law changes
         while flying, the axis's integrator is re-initialised so that the new law, evaluated at the axis's last
-        error e and error rate e_dot, returns the acceleration command a it gave last (laws.py, CS_OUT):
+        error e and error rate e_dot, returns the acceleration command a it gave last (laws.py, CS_OUT;
+        control/bumpless.py solves for I):
             PID:        I = (a - KP e - KD e_dot) / KI
             SMC, MASMC: s solves  k sw(s) + ETA s = KD a - KP e_dot - KI i_dot  (the left side grows with s),
                         I = (s - KP e - KD e_dot) / KI,  k = EPS (SMC) or K_a (MASMC), i_dot as the law has it
@@ -271,18 +260,16 @@ class FlightStack:
         g = self.params.values
         for axis in range(cascade.N_AXES):
             law = int(g[P[_AXIS_LAW_PARAM[axis]]])
-            base = axis * CS_BLOCK
             switched = law != old_laws[axis]
             if switched and law == LAW_MASMC:
-                self.cs[base + CS_KA] = g[axis * AXIS_BLOCK + SMC_EPS]
+                self.cs[axis, CS_KA] = g[axis * AXIS_BLOCK + SMC_EPS]
             own_gain = _GAIN_OWNER.get(name) in ((axis, law), (axis, LAW_SMC if law == LAW_MASMC else None))
             if flying and (switched or own_gain):
-                now = _bumpless_integrator(law, g, axis * AXIS_BLOCK, self.cs, base, self.cs[base + CS_OUT])
-                self.cs[base + CS_INT] = now
+                now = bumpless_integrator(law, g, axis, self.cs, self.cs[axis, CS_OUT])
+                self.cs[axis, CS_INT] = now
                 self._bleed_left[axis] = 0
                 if switched and old_laws[axis] != LAW_PID:            # from a chattering law: slide to its mean
-                    mean = _bumpless_integrator(law, g, axis * AXIS_BLOCK, self.cs, base,
-                                                float(self.command_avg[axis]))
+                    mean = bumpless_integrator(law, g, axis, self.cs, float(self.command_avg[axis]))
                     self._bleed[axis] = (mean - now) / self._bleed_n
                     self._bleed_left[axis] = self._sliding = self._bleed_n
         return value
@@ -310,7 +297,7 @@ class FlightStack:
         dt = self.control_dt_us * 1e-6
         if self._sliding:
             sliding = self._bleed_left > 0
-            self.cs[CS_INT::CS_BLOCK] += np.where(sliding, self._bleed, 0.0)
+            self.cs[:, CS_INT] += np.where(sliding, self._bleed, 0.0)
             self._bleed_left[sliding] -= 1
             self._sliding -= 1
         self.motor_cmd = cascade.cascade_update(measurement, self.reference, self.params.values, self.cs, dt,
@@ -380,7 +367,11 @@ class FlightStack:
         return m is not None and -m[2] < ON_GROUND_ALT_M and abs(m[5]) < ON_GROUND_VZ_M_S
 
     def _set_state(self, state: State) -> None:
+        """Change state (a no-op when it is the present one); RuntimeError when TRANSITIONS does not allow it,
+        which is a bug in the commander, never a refused command."""
         if state != self.state:
+            if state not in TRANSITIONS[self.state]:
+                raise RuntimeError(f"commander: no transition {self.state.name} -> {state.name}")
             self.state = state
             self.events.append(Event("state", state))
             if state == State.DISARMED:
@@ -391,4 +382,4 @@ class FlightStack:
         return ev
 
 
-__all__ = ["FlightStack", "State", "Refused", "Event", "WorldCommand", "px4_custom_mode"]
+__all__ = ["FlightStack", "State", "Refused", "Event", "WorldCommand", "TRANSITIONS", "px4_custom_mode"]

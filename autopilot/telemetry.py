@@ -21,10 +21,11 @@ from .params import AXES, LAW_MASMC, LAW_PID, P
 
 _LAW_GROUP = (0, 0, 1, 2, 2, 2)      # X, Y: POS_CTRL; Z: ALT_CTRL; ROLL, PITCH, YAW: ATT_CTRL
 assert AXES == ("X", "Y", "Z", "ROLL", "PITCH", "YAW")     # the order of samples.Loops
-# one step's numbers, concatenated: measurement (12), reference (4), cascade diag, controller state, motors
+# one step's numbers, concatenated: measurement (12), reference (4), cascade diag, controller state (flat,
+# axis by axis), motors
 _M, _R, _D = 0, 12, 16
 _CS = _D + cascade.N_DIAG
-_MOTOR = _CS + 6 * CS_BLOCK
+_MOTOR = _CS + cascade.N_CS
 
 
 DEFER_STEPS = 32
@@ -47,7 +48,7 @@ class AutopilotTelemetry:
         ex = st.mission_executor
         self._steps.append((t_us, st.state.name, ex.current_seq if ex else -1,
                             (int(g[P.POS_CTRL]), int(g[P.ALT_CTRL]), int(g[P.ATT_CTRL])),
-                            np.concatenate((st.measurement, st.reference, st.diag, st.cs, st.motor_cmd))))
+                            np.concatenate((st.measurement, st.reference, st.diag, st.cs.ravel(), st.motor_cmd))))
         if len(self._steps) >= DEFER_STEPS or time.monotonic() - self._oldest >= DEFER_MAX_AGE_S:
             self.flush()
 
@@ -62,15 +63,15 @@ class AutopilotTelemetry:
         for t_us, mode, mission_seq, laws, numbers in self._steps:
             v = numbers.tolist()
             m, r = v[_M:_M + 12], v[_R:_R + 4]
-            d, cs = v[_D:_D + cascade.N_DIAG], v[_CS:_CS + 6 * CS_BLOCK]
+            d = v[_D:_D + cascade.N_DIAG]
+            cs = [v[b:b + CS_BLOCK] for b in range(_CS, _MOTOR, CS_BLOCK)]     # cs[axis][field]
             refs = (r[0], r[1], r[2], d[cascade.D_PHI_REF], d[cascade.D_THETA_REF], r[3])
             meas = (m[0], m[1], -m[2], m[6], m[7], m[8])
             loops = []
-            for i in range(6):
+            for i, axis_cs in enumerate(cs):
                 law = laws[_LAW_GROUP[i]]
-                b = i * CS_BLOCK
-                loops.append(Loop(refs[i], meas[i], cs[b + CS_E], None if law == LAW_PID else cs[b + CS_S],
-                                  cs[b + CS_KA] if law == LAW_MASMC else None, cs[b + CS_OUT]))
+                loops.append(Loop(refs[i], meas[i], axis_cs[CS_E], None if law == LAW_PID else axis_cs[CS_S],
+                                  axis_cs[CS_KA] if law == LAW_MASMC else None, axis_cs[CS_OUT]))
             out.append(samples.Control(t_us, 0, mode, mission_seq, samples.Reference(r[0], r[1], r[2], r[3]),
                                        samples.Loops(*loops), d[cascade.D_U1:cascade.D_U4 + 1], v[_MOTOR:_MOTOR + 4]))
         self._steps.clear()

@@ -61,7 +61,7 @@ def fly(mission: list[MissionItem], params: ParamStore, perturbation: Perturbati
     rec_ref = np.empty((n_max, 4))
     rec_diag = np.empty((n_max, cascade.N_DIAG))
     rec_cmd = np.empty((n_max, 4))
-    rec_cs = np.empty((n_max, cascade.N_CS))
+    rec_cs = np.empty((n_max, cascade.N_AXES, CS_BLOCK))
     rec_seq = np.empty(n_max, dtype=np.int32)
     completed = False
     executor = stack.mission_executor
@@ -86,11 +86,9 @@ def fly(mission: list[MissionItem], params: ParamStore, perturbation: Perturbati
             completed = stack.mission_executor is not None and stack.mission_executor.finished
             break
         vehicle.step(cmd, n_sub)
-    ka_idx = np.arange(6) * CS_BLOCK + CS_KA
-    s_idx = np.arange(6) * CS_BLOCK + CS_S
     return FlightRecord(t[:n], rec_state[:n], rec_ref[:n], rec_diag[:n, cascade.D_U1:cascade.D_U4 + 1], rec_cmd[:n],
-                        rec_diag[:n, cascade.D_PHI_REF:cascade.D_THETA_REF + 1], rec_cs[:n, ka_idx],
-                        rec_cs[:n, s_idx], rec_seq[:n], completed)
+                        rec_diag[:n, cascade.D_PHI_REF:cascade.D_THETA_REF + 1], rec_cs[:n, :, CS_KA].copy(),
+                        rec_cs[:n, :, CS_S].copy(), rec_seq[:n], completed)
 
 
 def experiment_params(exp: Experiment, controller: str, variant: str) -> ParamStore:

@@ -34,11 +34,14 @@ import numpy as np
 from numba import njit
 
 from ..params import (
-    LAW_MASMC, LAW_PID, MASMC_K, MASMC_KMAX, MASMC_KMIN, MASMC_MU, PID_ILIM, PID_KD, PID_KI, PID_KP,
-    SMC_EPS, SMC_ETA, SMC_IBAND, SMC_ILIM, SMC_KD, SMC_KI, SMC_KP, SMC_PHI,
+    AXIS_BLOCK, LAW_MASMC, LAW_PID, MASMC_K, MASMC_KMAX, MASMC_KMIN, MASMC_MU, PID_ILIM, PID_KD, PID_KI,
+    PID_KP, SMC_EPS, SMC_ETA, SMC_IBAND, SMC_ILIM, SMC_KD, SMC_KI, SMC_KP, SMC_PHI,
 )
 
-# Per-axis controller state layout.
+# Controller state: one row per axis (AXIS_X .. AXIS_YAW of params.py), these are its fields:
+# cs[axis, CS_INT], shape (N_AXES, CS_BLOCK). The gains of an axis are g[axis * AXIS_BLOCK + PID_KP ..]
+# in the packed parameter vector g (params.py). The laws take (g, axis, cs) and index in place: a
+# row view per call would cost numba a reference count round trip per axis and step.
 CS_INT, CS_KA, CS_S, CS_E, CS_EDOT, CS_OUT, CS_SAT = range(7)
 CS_BLOCK = 7
 
@@ -70,55 +73,69 @@ def adapt_gain(k_a: float, s: float, dt: float, rate: float, mu: float, k_m: flo
 
 
 @njit(cache=True)
-def reset_axis(cs: np.ndarray, base: int, g: np.ndarray, gbase: int) -> None:
+def reset_axis(cs: np.ndarray, axis: int, g: np.ndarray) -> None:
     """Controller state of one axis at rest: no integral, K_a at its threshold K_m."""
-    cs[base + CS_INT] = 0.0
-    cs[base + CS_KA] = g[gbase + SMC_EPS]
-    cs[base + CS_S] = 0.0
-    cs[base + CS_E] = 0.0
-    cs[base + CS_EDOT] = 0.0
-    cs[base + CS_OUT] = 0.0
-    cs[base + CS_SAT] = 0.0
+    cs[axis, CS_INT] = 0.0
+    cs[axis, CS_KA] = g[axis * AXIS_BLOCK + SMC_EPS]
+    cs[axis, CS_S] = 0.0
+    cs[axis, CS_E] = 0.0
+    cs[axis, CS_EDOT] = 0.0
+    cs[axis, CS_OUT] = 0.0
+    cs[axis, CS_SAT] = 0.0
 
 
 @njit(cache=True)
-def axis_update(law: int, e: float, e_dot: float, a_ref: float, dt: float, g: np.ndarray, gbase: int,
-                cs: np.ndarray, base: int) -> float:
-    """Acceleration command of one axis; updates the axis state cs[base:base+CS_BLOCK].
+def axis_update(law: int, e: float, e_dot: float, a_ref: float, dt: float, g: np.ndarray, axis: int,
+                cs: np.ndarray) -> float:
+    """Acceleration command of one axis under `law`; updates the axis's row of cs in place.
 
-    Anti-windup (all laws): cs[CS_SAT] is +1/-1 when the cascade found this axis's last command
+    Parameters
+    ----------
+    law : LAW_PID, LAW_SMC or LAW_MASMC
+    e, e_dot : error x_ref - x and its rate [m, m/s] or [rad, rad/s]
+    a_ref : reference acceleration [m/s^2] or [rad/s^2]
+    dt : control period [s]
+    g : packed parameter vector (the axis's gains g[axis * AXIS_BLOCK + PID_KP ..])
+    axis : AXIS_X .. AXIS_YAW
+    cs : controller state, float64[N_AXES, CS_BLOCK]
+
+    Returns
+    -------
+    a : acceleration command [m/s^2] or [rad/s^2] (also left in cs[axis, CS_OUT])
+
+    Anti-windup (all laws): cs[axis, CS_SAT] is +1/-1 when the cascade found this axis's last command
     saturated high/low; the integrator then does not integrate an error that pushes further into
     the limit (conditional integration), and is clamped to +-ILIM.
     """
-    integral = cs[base + CS_INT]
-    winding = cs[base + CS_SAT] * e > 0.0
+    gb = axis * AXIS_BLOCK                  # the axis's first gain in g
+    integral = cs[axis, CS_INT]
+    winding = cs[axis, CS_SAT] * e > 0.0
     if law == LAW_PID:
-        a = g[gbase + PID_KP] * e + g[gbase + PID_KI] * integral + g[gbase + PID_KD] * e_dot
-        lim = g[gbase + PID_ILIM]
+        a = g[gb + PID_KP] * e + g[gb + PID_KI] * integral + g[gb + PID_KD] * e_dot
+        lim = g[gb + PID_ILIM]
         if not winding:
             integral = min(max(integral + e * dt, -lim), lim)
         s = 0.0
     else:
-        kp = g[gbase + SMC_KP]
-        ki = g[gbase + SMC_KI]
-        kd = g[gbase + SMC_KD]
-        in_band = abs(e) < g[gbase + SMC_IBAND] and not winding
+        kp = g[gb + SMC_KP]
+        ki = g[gb + SMC_KI]
+        kd = g[gb + SMC_KD]
+        in_band = abs(e) < g[gb + SMC_IBAND] and not winding
         i_dot = e if in_band else 0.0
         s = kp * e + ki * integral + kd * e_dot                              # eq. 44
         if law == LAW_MASMC:
-            k_sw = cs[base + CS_KA]
-            cs[base + CS_KA] = adapt_gain(k_sw, s, dt, g[gbase + MASMC_K], g[gbase + MASMC_MU],
-                                          g[gbase + SMC_EPS], g[gbase + MASMC_KMIN], g[gbase + MASMC_KMAX])
+            k_sw = cs[axis, CS_KA]
+            cs[axis, CS_KA] = adapt_gain(k_sw, s, dt, g[gb + MASMC_K], g[gb + MASMC_MU], g[gb + SMC_EPS],
+                                         g[gb + MASMC_KMIN], g[gb + MASMC_KMAX])
         else:
-            k_sw = g[gbase + SMC_EPS]
-        sw = switching(s, g[gbase + SMC_PHI])
-        a = a_ref + (kp * e_dot + ki * i_dot + k_sw * sw + g[gbase + SMC_ETA] * s) / kd   # eqs. 45-46
-        lim = g[gbase + SMC_ILIM]
+            k_sw = g[gb + SMC_EPS]
+        sw = switching(s, g[gb + SMC_PHI])
+        a = a_ref + (kp * e_dot + ki * i_dot + k_sw * sw + g[gb + SMC_ETA] * s) / kd   # eqs. 45-46
+        lim = g[gb + SMC_ILIM]
         integral = min(max(integral + i_dot * dt, -lim), lim)
-    cs[base + CS_INT] = integral
-    cs[base + CS_S] = s
-    cs[base + CS_E] = e
-    cs[base + CS_EDOT] = e_dot
-    cs[base + CS_OUT] = a
+    cs[axis, CS_INT] = integral
+    cs[axis, CS_S] = s
+    cs[axis, CS_E] = e
+    cs[axis, CS_EDOT] = e_dot
+    cs[axis, CS_OUT] = a
     return a
-

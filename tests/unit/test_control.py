@@ -1,10 +1,14 @@
 """Controller, mixer and cascade checks through their compiled interfaces."""
+import math
+
 import numpy as np
 import pytest
 
-from autopilot.control.laws import adapt_gain, switching
+from autopilot.cascade import new_state
+from autopilot.control.bumpless import bumpless_integrator, solve_surface
+from autopilot.control.laws import CS_E, CS_EDOT, CS_INT, CS_KA, adapt_gain, axis_update, switching
 from autopilot.mixer import allocation, mix
-from autopilot.params import PARAM_SPECS, ParamError, ParamStore
+from autopilot.params import AXIS_Z, LAW_NAMES, P, PARAM_SPECS, ParamError, ParamStore
 from gcs.experiments import evaluate, load_experiment, PAPER_DIR
 from gcs.inprocess import experiment_params, fly
 
@@ -111,3 +115,58 @@ def test_paper_claims_on_the_step(variant):
         assert ms["masmc"][idx] < ms["smc"][idx]
         assert ms["masmc"][idx] < ms["pid"][idx]
     assert ms["masmc"]["overshoot_pct"] < 0.5
+
+
+# ---- bumpless transfer (autopilot/control/bumpless.py) --------------------------------------------
+def _axis_with_error(g, e, e_dot, k_a=None):
+    """Controller state with axis Z's last error and error rate set (as the step before a transfer left them)."""
+    cs = new_state(g)
+    cs[AXIS_Z, CS_E], cs[AXIS_Z, CS_EDOT] = e, e_dot
+    if k_a is not None:
+        cs[AXIS_Z, CS_KA] = k_a
+    return cs
+
+
+# (law, overrides, commands a): SMC's layer at the Z defaults is |KD a - KP e_dot - KI i_dot| <= EPS + ETA PHI = 0.7
+BUMPLESS_CASES = [
+    ("pid", {}, (0.8, -1.5)),
+    ("smc", {}, (0.3, 2.0, -2.0)),                       # PHI > 0: inside and outside the boundary layer
+    ("smc", {"SMC_Z_PHI": 0.0}, (2.0, -2.0)),            # sgn: outside |rhs| <= EPS, where a solution exists
+    ("masmc", {}, (0.3, 5.0, -5.0)),                     # K_a = 3: the layer is |rhs| <= 3.2
+]
+
+
+@pytest.mark.parametrize("law, overrides, commands", BUMPLESS_CASES)
+@pytest.mark.parametrize("e, e_dot", [(0.02, 0.1), (0.3, -0.2)])    # inside, outside the integration band
+def test_bumpless_integrator_gives_back_the_command(law, overrides, commands, e, e_dot):
+    g = ParamStore({**overrides, "PID_Z_ILIM": 50.0, "SMC_Z_ILIM": 50.0}).values
+    for a in commands:
+        cs = _axis_with_error(g, e, e_dot, k_a=3.0 if law == "masmc" else None)   # MASMC: K_a, not EPS
+        integral = bumpless_integrator(LAW_NAMES[law], g, AXIS_Z, cs, a)
+        assert abs(integral) < 50.0                     # not clamped: the command is matched exactly
+        cs[AXIS_Z, CS_INT] = integral
+        assert axis_update(LAW_NAMES[law], e, e_dot, 0.0, 0.005, g, AXIS_Z, cs) == pytest.approx(a, abs=1e-12)
+
+
+@pytest.mark.parametrize("law", ["pid", "smc", "masmc"])
+def test_bumpless_integrator_clamps_and_keeps_without_integrator(law):
+    g = ParamStore().values
+    lim = g[P.PID_Z_ILIM] if law == "pid" else g[P.SMC_Z_ILIM]
+    for a in (500.0, -500.0):
+        cs = _axis_with_error(g, 0.02, 0.1)
+        assert bumpless_integrator(LAW_NAMES[law], g, AXIS_Z, cs, a) == math.copysign(lim, a)
+    ki = "PID_Z_KI" if law == "pid" else "SMC_Z_KI"
+    g = ParamStore({ki: 0.0}).values
+    cs = _axis_with_error(g, 0.02, 0.1)
+    cs[AXIS_Z, CS_INT] = 0.123
+    assert bumpless_integrator(LAW_NAMES[law], g, AXIS_Z, cs, 0.8) == 0.123
+
+
+def test_solve_surface_reaching_law():
+    k, eta, phi = 0.5, 4.0, 0.05
+    for s in (0.01, -0.03, 0.2, -1.0):                  # inside and outside the layer |s| <= phi
+        rhs = k * switching(s, phi) + eta * s
+        assert solve_surface(rhs, k, eta, phi) == pytest.approx(s, abs=1e-15)
+    assert solve_surface(1.3, k, eta, 0.0) == pytest.approx((1.3 - k) / eta, abs=1e-15)
+    assert solve_surface(-0.4, k, eta, 0.0) == 0.0      # |rhs| <= k under sgn: no solution, the nearest s
+    assert solve_surface(0.9, k, 0.0, phi) == phi       # eta = 0 beyond the layer: its edge

@@ -1,0 +1,128 @@
+"""The commander's state machine on its own: every transition of its table reached through the public
+FlightStack API on hand-made measurements, nothing else allowed."""
+import math
+
+import numpy as np
+import pytest
+
+from autopilot.commander import TRANSITIONS, FlightStack, Refused, State, px4_custom_mode
+from autopilot.mission_item import MAV_FRAME_LOCAL_NED, NAV_LAND, NAV_TAKEOFF, NAV_WAYPOINT, MissionItem
+from autopilot.params import ParamStore
+from spider_link.contract import PX4_MAIN_AUTO, PX4_MODE_MISSION, PX4_MODE_NAMES, px4_mode_of
+
+DT_US = 5000
+ALT_M = 1.0
+
+
+def _item(seq: int, command: int, z: float, x: float = math.nan, y: float = math.nan) -> MissionItem:
+    return MissionItem(seq, MAV_FRAME_LOCAL_NED, command, 0, 1, 0.0, 0.0, 0.0, math.nan, x, y, z)
+
+
+TAKEOFF_AND_LAND = [_item(0, NAV_TAKEOFF, -ALT_M), _item(1, NAV_WAYPOINT, -ALT_M, 0.0, 0.0), _item(2, NAV_LAND, 0.0)]
+WAYPOINT_ONLY = [_item(0, NAV_WAYPOINT, -ALT_M, 0.0, 0.0)]
+
+
+def _measurement(alt_m: float) -> np.ndarray:
+    """At rest at the origin, alt_m up (on the ground below 2 cm)."""
+    m = np.zeros(12)
+    m[2] = -alt_m
+    return m
+
+
+def _step(st: FlightStack, alt_m: float) -> None:
+    st.update(st.time_us + DT_US, _measurement(alt_m))
+
+
+def _armed(mission=TAKEOFF_AND_LAND) -> FlightStack:
+    st = FlightStack(ParamStore(), DT_US)
+    st.update(0, _measurement(0.0))
+    st.set_mission(mission)
+    st.arm()
+    return st
+
+
+def _in_state(state: State) -> FlightStack:
+    """A stack in `state`, airborne unless ARMED."""
+    st = _armed()
+    if state == State.MISSION:
+        st.start_mission()
+        _step(st, 0.5)
+    elif state != State.ARMED:
+        st.takeoff(ALT_M)
+        _step(st, ALT_M if state == State.HOLD else 0.5)      # at the takeoff altitude: HOLD
+        if state == State.LAND:
+            st.land()
+    assert st.state == state
+    return st
+
+
+def _disarm(st: FlightStack) -> None:
+    if st.state != State.ARMED:
+        with pytest.raises(Refused):
+            st.disarm()                                 # in the air only by force
+    st.disarm(force=st.state != State.ARMED)
+
+
+COMMANDS = {"disarm": _disarm, "takeoff": lambda st: st.takeoff(ALT_M), "start_mission": FlightStack.start_mission,
+            "hold": FlightStack.hold, "land": FlightStack.land}
+
+
+def _touchdown(st: FlightStack) -> None:
+    _step(st, 0.0)                                      # the landing item starts ...
+    _step(st, 0.0)                                      # ... and sees the ground at a later step
+
+
+def _events_driven() -> list[FlightStack]:
+    """Transitions no command makes: takeoff altitude reached, mission finished, touchdown, auto-disarm."""
+    finished = _armed(WAYPOINT_ONLY)
+    finished.start_mission()
+    _step(finished, ALT_M)                              # the only waypoint reached, hold 0: MISSION -> HOLD
+    landed = _armed()
+    landed.start_mission()
+    _step(landed, ALT_M)                                # takeoff and waypoint done, landing item current
+    _touchdown(landed)                                  # MISSION -> ARMED
+    auto = _in_state(State.LAND)
+    _touchdown(auto)                                    # LAND -> ARMED
+    delay_s = auto.params.get("COM_DISARM_LND")
+    for _ in range(int(delay_s * 1e6 / DT_US)):
+        _step(auto, 0.0)
+    assert [st.state for st in (finished, landed, auto)] == [State.HOLD, State.ARMED, State.DISARMED]
+    return [finished, landed, auto]
+
+
+def _transitions(st: FlightStack) -> set[tuple[State, State]]:
+    seen, state = set(), State.DISARMED
+    for ev in st.drain_events():
+        if ev.kind == "state":
+            seen.add((state, ev.value))
+            state = ev.value
+    return seen
+
+
+def test_every_transition_of_the_table_is_reached_and_no_other():
+    seen = set()
+    for state in (State.ARMED, State.TAKEOFF, State.MISSION, State.HOLD, State.LAND):
+        for command in COMMANDS.values():
+            st = _in_state(state)
+            command(st)
+            seen |= _transitions(st)
+    for st in _events_driven():
+        seen |= _transitions(st)
+    assert seen == {(a, b) for a, targets in TRANSITIONS.items() for b in targets}
+
+
+def test_a_transition_outside_the_table_is_an_internal_error():
+    st = FlightStack(ParamStore(), DT_US)
+    st.update(0, _measurement(0.0))
+    with pytest.raises(RuntimeError, match="DISARMED -> LAND"):
+        st._set_state(State.LAND)
+    assert st.state == State.DISARMED and st.drain_events() == []
+
+
+def test_px4_custom_modes_of_the_states():
+    names = {State.DISARMED: "READY", State.ARMED: "READY", State.TAKEOFF: "TAKEOFF", State.MISSION: "MISSION",
+             State.HOLD: "LOITER", State.LAND: "LAND"}
+    for state, name in names.items():
+        main, sub = px4_mode_of(px4_custom_mode(state))
+        assert (main, PX4_MODE_NAMES[sub]) == (PX4_MAIN_AUTO, name)
+    assert px4_custom_mode(State.MISSION) == PX4_MODE_MISSION == (4 << 16) | (4 << 24)
