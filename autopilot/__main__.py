@@ -19,6 +19,7 @@ from .mavlink.hil_client import HilClient
 from .mavlink.signing import TimestampStore, default_state_file, key_of_passphrase
 from .param_file import load_param_file
 from .params import LAW_NAMES, ParamError, ParamStore
+from .warmup import warm_up
 
 GCS_POLL_INTERVAL_S = 0.002         # while frames flow: how often the ground links are looked at (wall)
 FLOW_TIMEOUT_S = 0.02               # no frame for this long: back to waiting on every link
@@ -124,6 +125,7 @@ def main(argv=None) -> int:
             gcs.close()
             hil.close()
             return 2
+    warm_up(hil, control_dt_us, log)       # before the simulator hears from us: no lockstep frame waits on numba
     if args.cpu is not None:
         pin_main_thread(args.cpu)
     gc.freeze()      # what start-up built lives to the end: keep the collector from walking it per frame
