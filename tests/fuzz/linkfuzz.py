@@ -551,8 +551,12 @@ KNOWN_BUGS = {
     # GET_MESSAGE_INTERVAL (param1) or REQUEST_MESSAGE of MESSAGE_INTERVAL (param2) for a message id outside
     # 0..65535: MESSAGE_INTERVAL.message_id is a uint16, packing it raises struct.error, no COMMAND_ACK is sent.
     "message-id-beyond-uint16": _is_message_id_bug,
-    # SETUP_SIGNING with initial_timestamp >= 2**48 (generated only WITH_KNOWN_BUGS): signatures carry 48 bits.
-    "signing-timestamp-beyond-48-bits": lambda p: p.kind == "liveness" and p.text.startswith("signing timestamp"),
+    # SETUP_SIGNING with initial_timestamp >= 2**48 (generated only WITH_KNOWN_BUGS): signatures carry 48 bits
+    # (and from 2**64 - 1 on, packing the timestamp raises struct.error in the handler and in every later send).
+    "signing-timestamp-beyond-48-bits": lambda p: (
+        (p.kind == "liveness" and p.text.startswith("signing timestamp"))
+        or (p.kind in ("crash", "handler") and "struct.error" in p.text
+            and ("in _sign" in p.text or "sign_packet" in p.text))),
     # After a landing, the auto-disarm (COM_DISARM_LND) fires while the vehicle is off the ground (lifted, e.g. by
     # a USER_1 force): FlightStack.update raises Refused("disarm refused: vehicle is flying") out of the control step.
     "auto-disarm-off-the-ground": lambda p: p.kind == "crash" and "disarm refused: vehicle is flying" in p.text
@@ -659,6 +663,7 @@ def _signs_beyond_48_bits(data: bytes) -> bool:
 
 
 MISSION_COMMANDS = (16, 19, 21, 22, MAV_CMD_USER_1, MAV_CMD_USER_2)
+ITEM_MESSAGES = (mavlink.MAVLink_mission_item_int_message,) * 4 + (mavlink.MAVLink_mission_item_message,)
 FLIGHT_COMMANDS = (mavlink.MAV_CMD_COMPONENT_ARM_DISARM, mavlink.MAV_CMD_NAV_TAKEOFF, mavlink.MAV_CMD_MISSION_START,
                    mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_CMD_NAV_LAND, mavlink.MAV_CMD_DO_PAUSE_CONTINUE,
                    mavlink.MAV_CMD_DO_SET_MISSION_CURRENT, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL,
@@ -741,7 +746,7 @@ def gcs_ops(src, instance: int, n: int) -> list[GcsOp]:
             for seq in range(items):
                 if chance(src, 8):
                     seq = src.integer(0, items)                          # out of order, or beyond the count
-                cls = choice(src, (mavlink.MAVLink_mission_item_int_message,) * 4 + (mavlink.MAVLink_mission_item_message,))
+                cls = choice(src, ITEM_MESSAGES)
                 data = frame(src, (), target, source=peer.source, cls=cls,
                              fixed={**vehicle, **item_fields(src, cls, seq)})
                 send(damage(src, data) if chance(src, 5) else data)
@@ -826,7 +831,7 @@ class GcsHarness:
             else:
                 self.link.on_idle()
         except Exception:
-            self.problems.append(Problem("crash", traceback.format_exc(limit=8), op.data or None, repr(op)))
+            self.problems.append(Problem("crash", traceback.format_exc(limit=-10), op.data or None, repr(op)))
         self._handler_problems(op.data or None)
         self.transport.sent.clear()
 
@@ -922,7 +927,7 @@ class GcsHarness:
                 if not any(m.get_type() == "HEARTBEAT" for m in self._sent_to(gcs)):
                     self.problems.append(Problem("liveness", f"no HEARTBEAT stream in sim time (interval {interval})"))
         except Exception:
-            self.problems.append(Problem("crash", "in the liveness check: " + traceback.format_exc(limit=8)))
+            self.problems.append(Problem("crash", "in the liveness check: " + traceback.format_exc(limit=-10)))
         self._handler_problems(None, " (in the liveness check)")
         self.transport.sent.clear()
         if self.transport.signing:           # a fuzzed SETUP_SIGNING set a key: reset, or every later batch of
@@ -968,7 +973,7 @@ class HilClientHarness:
         try:
             frames = self._receive(data)
         except Exception:
-            self.problems.append(Problem("crash", traceback.format_exc(limit=8), data))
+            self.problems.append(Problem("crash", traceback.format_exc(limit=-10), data))
             return
         expected = [int(m.time_usec) for m in _parse_all(data) if m.get_type() == "ODOMETRY"]
         got = [t for t, _ in frames]
@@ -1001,7 +1006,7 @@ class HilClientHarness:
         try:
             frames = self._receive(packed_sensor_frame(RandomSource(self._t_us), self._t_us, state))
         except Exception:
-            self.problems.append(Problem("crash", "valid frame: " + traceback.format_exc(limit=8), after))
+            self.problems.append(Problem("crash", "valid frame: " + traceback.format_exc(limit=-10), after))
             return
         if [t for t, _ in frames] != [self._t_us] or frames[0][1][:3].tolist() != [0.25, -0.5, -1.0]:
             self.problems.append(Problem("liveness", f"a valid frame after this one read as {frames}", after))
@@ -1065,7 +1070,7 @@ class HilServerHarness:
         try:
             self._deliver(sock, data)
         except Exception:
-            self.problems.append(Problem("crash", traceback.format_exc(limit=8), data))
+            self.problems.append(Problem("crash", traceback.format_exc(limit=-10), data))
             return
         if stranger is None:
             msgs = _parse_all(data)
@@ -1106,7 +1111,7 @@ class HilServerHarness:
         try:
             self._deliver(self.peer, msg.pack(self._peer_mav))
         except Exception:
-            self.problems.append(Problem("crash", "valid answer: " + traceback.format_exc(limit=8), after))
+            self.problems.append(Problem("crash", "valid answer: " + traceback.format_exc(limit=-10), after))
             return
         s = self.server
         if s._got_actuators_for != self._t_us or s.motor_cmd.tolist() != [250.0, 125.0, 375.0, 500.0]:
