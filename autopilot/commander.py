@@ -285,7 +285,8 @@ class FlightStack:
             return self.motor_cmd
         if state == State.ARMED:
             self._idle_on_ground(measurement)
-            if self.disarm_at_us is not None and t_us >= self.disarm_at_us:
+            # the auto-disarm after a landing waits while the vehicle is off the ground (lifted by a force)
+            if self.disarm_at_us is not None and t_us >= self.disarm_at_us and self._on_ground():
                 self.disarm_at_us = None
                 self.disarm()
                 self.motor_cmd = np.zeros(4)

@@ -21,6 +21,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 SIGNING_EPOCH_UNIX_S = 1420070400          # 2015-01-01, the spec's timestamp origin
 TIMESTAMP_UNITS_PER_S = 100_000            # 10 us
+TIMESTAMP_MAX = (1 << 48) - 1              # a signature carries 48 bits of timestamp
 UNSIGNED_ALLOWED = frozenset({mavlink.MAVLINK_MSG_ID_HEARTBEAT})
 
 
@@ -80,6 +81,9 @@ class SigningProtocol:
         self.store = store
 
     def handle(self, msg, reply, now: float) -> None:
+        if msg.initial_timestamp > TIMESTAMP_MAX:
+            self.transport.statustext("signing setup refused: timestamp beyond 48 bits")
+            return
         key = bytes(msg.secret_key)
         if not any(key) and msg.initial_timestamp == 0:
             self.save()

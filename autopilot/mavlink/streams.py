@@ -53,6 +53,14 @@ DATA_STREAM_GROUPS = {
 ONE_SHOT_MESSAGES = frozenset(DEFAULT_STREAMS_US) | {mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION}
 
 
+def _interval_message_id(value: float, what: str) -> int:
+    """The message id of a MESSAGE_INTERVAL answer: an integer its uint16 field can carry, else DENIED."""
+    msg_id = integer(value, f"{what}: message id")
+    if not 0 <= msg_id <= 0xFFFF:
+        raise Refused(f"{what}: message id {msg_id} outside 0..65535", "denied")
+    return msg_id
+
+
 class StreamTable:
     """One endpoint's stream intervals and when each message is next due [us of sim time]."""
 
@@ -189,14 +197,14 @@ class Streams:
         return self.transport.mav.message_interval_encode(max(msg_id, 0), -1 if interval < 0 else interval)
 
     def get_message_interval(self, p, reply: Reply) -> Outcome:
-        reply(self.message_interval(reply, integer(p[0], "message interval request refused: message id")))
+        reply(self.message_interval(reply, _interval_message_id(p[0], "message interval request refused")))
         return Outcome.ACCEPTED
 
     def request_message(self, p, reply: Reply) -> Outcome:
         msg_id = integer(p[0], "message request refused: message id (param1)")
         every = integer(p[6], "message request refused: response target (param7)", default=0) == 2
         if msg_id == mavlink.MAVLINK_MSG_ID_MESSAGE_INTERVAL:
-            m = self.message_interval(reply, integer(p[1], "message request refused: message id (param2)"))
+            m = self.message_interval(reply, _interval_message_id(p[1], "message request refused"))
         elif msg_id in ONE_SHOT_MESSAGES:
             m = self.messages.build(msg_id)
             if m is None:
