@@ -61,7 +61,8 @@ def fly(mission: list[MissionItem], params: ParamStore, perturbation: Perturbati
     rec_ref = np.empty((n_max, 4))
     rec_diag = np.empty((n_max, cascade.N_DIAG))
     rec_cmd = np.empty((n_max, 4))
-    rec_cs = np.empty((n_max, cascade.N_AXES, CS_BLOCK))
+    rec_cs = np.empty((n_max, cascade.N_CS))
+    cs_flat = stack.cs.reshape(cascade.N_CS)    # a view (the stack updates cs in place): 1-D copies are cheaper
     rec_seq = np.empty(n_max, dtype=np.int32)
     completed = False
     executor = stack.mission_executor
@@ -79,16 +80,17 @@ def fly(mission: list[MissionItem], params: ParamStore, perturbation: Perturbati
         rec_ref[k] = stack.reference
         rec_diag[k] = stack.diag
         rec_cmd[k] = cmd
-        rec_cs[k] = stack.cs                  # whole controller state; K_a and s are sliced out below
+        rec_cs[k] = cs_flat                   # whole controller state; K_a and s are sliced out below
         rec_seq[k] = executor.current_seq
         n = k + 1
         if stack.state == State.DISARMED:
             completed = stack.mission_executor is not None and stack.mission_executor.finished
             break
         vehicle.step(cmd, n_sub)
+    cs_rec = rec_cs[:n].reshape(n, cascade.N_AXES, CS_BLOCK)
     return FlightRecord(t[:n], rec_state[:n], rec_ref[:n], rec_diag[:n, cascade.D_U1:cascade.D_U4 + 1], rec_cmd[:n],
-                        rec_diag[:n, cascade.D_PHI_REF:cascade.D_THETA_REF + 1], rec_cs[:n, :, CS_KA].copy(),
-                        rec_cs[:n, :, CS_S].copy(), rec_seq[:n], completed)
+                        rec_diag[:n, cascade.D_PHI_REF:cascade.D_THETA_REF + 1], cs_rec[:, :, CS_KA].copy(),
+                        cs_rec[:, :, CS_S].copy(), rec_seq[:n], completed)
 
 
 def experiment_params(exp: Experiment, controller: str, variant: str) -> ParamStore:
