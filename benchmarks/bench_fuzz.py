@@ -1,6 +1,6 @@
 """Fuzz the GCS link and the HIL link with hundreds of thousands of inputs (issue 10, item 6).
 
-    python benchmarks/bench_fuzz.py [--gcs N] [--hil N] [--seed S] [--with-known-bugs]
+    python benchmarks/bench_fuzz.py [--gcs N] [--hil N] [--seed S]
 
 The inputs and harnesses of tests/fuzz/linkfuzz.py (the CI tests run a few thousand of them), drawn from
 a seeded generator: the GCS link is the real GroundLink (every protocol, a FlightStack) without sockets on
@@ -9,9 +9,7 @@ fresh vehicle every 1000 datagrams), and checked after every batch: parameters w
 stored mission valid, a PARAM_REQUEST_READ answered, HEARTBEAT sent idle and in sim time. The HIL link is
 the real HilClient and HilServer on loopback sockets, each fuzzed datagram followed by a valid frame that
 must be read. Prints inputs/s, crashes (an exception escaped), handler exceptions (raised and caught by the
-link), invariant and liveness failures, the reported bugs hit by name (tests/fuzz/test_fuzz_links.py
-reproduces each; their triggers are left out unless --with-known-bugs), and how deep the fuzz reached.
-Exits 1 if anything not already reported went wrong.
+link), invariant and liveness failures, and how deep the fuzz reached. Exits 1 if anything went wrong.
 """
 from __future__ import annotations
 
@@ -29,11 +27,9 @@ FRESH_EVERY = 1000
 
 
 def _summary(problems: list[lf.Problem]) -> str:
-    kinds = Counter(p.kind for p in problems if p.known is None)
-    known = Counter(p.known for p in problems if p.known is not None)
-    return (f"new problems: crashes {kinds['crash']}, handler exceptions {kinds['handler']}, invariant failures "
-            f"{kinds['invariant']}, liveness failures {kinds['liveness']}; reported bugs hit: "
-            f"{dict(known) if known else 'none'}")
+    kinds = Counter(p.kind for p in problems)
+    return (f"problems: crashes {kinds['crash']}, handler exceptions {kinds['handler']}, invariant failures "
+            f"{kinds['invariant']}, liveness failures {kinds['liveness']}")
 
 
 def fuzz_gcs(n: int, seed: int) -> tuple[list, dict]:
@@ -93,16 +89,14 @@ def main() -> int:
     ap.add_argument("--gcs", type=int, default=100_000, help="GCS-link datagrams (default 100,000)")
     ap.add_argument("--hil", type=int, default=50_000, help="HIL-link datagrams to each end (default 50,000)")
     ap.add_argument("--seed", type=int, default=1)
-    ap.add_argument("--with-known-bugs", action="store_true", help="also generate the reported bugs' triggers")
     ap.add_argument("--show", type=int, default=3, help="print this many problems in full")
     args = ap.parse_args()
-    lf.WITH_KNOWN_BUGS = args.with_known_bugs
     t0 = time.perf_counter()
     gcs_problems, g = fuzz_gcs(args.gcs, args.seed)
     print(f"GCS link: {g['inputs']:,} datagrams in {g['s']:.1f} s ({g['inputs'] / g['s']:,.0f}/s), "
           f"{g['checks']:,} batches checked")
     print(f"  {_summary(gcs_problems)}")
-    live = g["checks"] - sum(p.kind == "liveness" and p.known is None for p in gcs_problems)
+    live = g["checks"] - sum(p.kind == "liveness" for p in gcs_problems)
     print(f"  after every batch: request answered and heartbeat sent in {live:,} of {g['checks']:,}")
     print(f"  reached: {sum(g['acted'].values()):,} messages acted on ({len(g['acted'])} types, fewest "
           f"{min(g['acted'].values()) if g['acted'] else 0}); {g['uploads']} missions stored; states "
@@ -122,16 +116,9 @@ def main() -> int:
     problems = gcs_problems + hil_problems
     total = g["inputs"] + h["client"] + h["server"]
     print(f"total: {total:,} inputs in {time.perf_counter() - t0:.1f} s; {_summary(problems)}")
-    unknown = [p for p in problems if p.known is None]
-    if unknown:
-        print(lf.report(unknown, args.show))
-    known = {}
-    for p in problems:
-        if p.known is not None:
-            known.setdefault(p.known, p)
-    for name, p in known.items():
-        print(f"known bug {name}, first seen as:\n{str(p)[:1500]}")
-    return 1 if unknown else 0
+    if problems:
+        print(lf.report(problems, args.show))
+    return 1 if problems else 0
 
 
 if __name__ == "__main__":

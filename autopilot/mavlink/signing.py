@@ -8,7 +8,8 @@ unsigned message accepted is HEARTBEAT, which makes a ground station a peer and 
 Refusals are counted. The timestamp (10 us units since 2015-01-01) is the larger of the wall clock
 and the one saved in the state file, and is saved again when the link closes, so a restarted
 vehicle never reuses a timestamp. SETUP_SIGNING (addressed to the vehicle, and signed when a key is
-in force) sets a new key and timestamp; an all-zero key with timestamp 0 turns signing off.
+in force) sets a new key and timestamp (refused when the timestamp is over a day ahead of the wall clock:
+a signature carries 48 bits of it); an all-zero key with timestamp 0 turns signing off.
 """
 from __future__ import annotations
 
@@ -21,7 +22,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 SIGNING_EPOCH_UNIX_S = 1420070400          # 2015-01-01, the spec's timestamp origin
 TIMESTAMP_UNITS_PER_S = 100_000            # 10 us
-TIMESTAMP_MAX = (1 << 48) - 1              # a signature carries 48 bits of timestamp
+MAX_AHEAD_OF_WALL = 86_400 * TIMESTAMP_UNITS_PER_S    # SETUP_SIGNING: at most a day ahead of our clock
 UNSIGNED_ALLOWED = frozenset({mavlink.MAVLINK_MSG_ID_HEARTBEAT})
 
 
@@ -81,8 +82,9 @@ class SigningProtocol:
         self.store = store
 
     def handle(self, msg, reply, now: float) -> None:
-        if msg.initial_timestamp > TIMESTAMP_MAX:
-            self.transport.statustext("signing setup refused: timestamp beyond 48 bits")
+        if msg.initial_timestamp > wall_timestamp() + MAX_AHEAD_OF_WALL:
+            # the 48 bits of a signature's timestamp last until 2104; one far ahead would run them out
+            self.transport.statustext("signing setup refused: timestamp over a day ahead")
             return
         key = bytes(msg.secret_key)
         if not any(key) and msg.initial_timestamp == 0:

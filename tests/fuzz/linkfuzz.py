@@ -18,8 +18,9 @@ The harnesses run the product's own code: the GCS link is the real `GroundLink` 
 does) on a fake clock; the HIL link is the real `HilClient` and `HilServer` on loopback UDP sockets,
 compiled codec included. They never stop at the first problem: each one is recorded with the input
 that caused it (`Problem`), so the benchmark can count and the tests can fail with a reproduction.
-Bugs found and reported are named in KNOWN_BUGS (each has a strict xfail test reproducing it); the fuzz
-tests tolerate those and nothing else.
+The bugs these fuzzers found (SETUP_SIGNING timestamps beyond 48 bits, message ids beyond uint16 in
+message-interval requests, the auto-disarm raising out of the control step) are fixed; their reproductions
+are regression tests at the end of test_fuzz_links.py.
 
 For the flight under fuzz (test_flight_under_fuzz.py): `ignorable_gcs_datagram` and `ignorable_hil_datagram`
 make only datagrams a correct vehicle must ignore (strangers' system ids, addressed to other systems,
@@ -60,9 +61,6 @@ SIGNING_KEYS = (b"k" * 32, b"\x01" * 32, bytes(32))
 HEARTBEAT_ID = mavlink.MAVLINK_MSG_ID_HEARTBEAT
 TIMESTAMP_MAX = (1 << 48) - 1          # a signature carries 48 bits of timestamp
 
-# Inputs that trigger the bugs reported and reproduced in test_fuzz_links.py (strict xfail tests) are left out
-# unless this is set (bench_fuzz.py --with-known-bugs): SETUP_SIGNING with an initial_timestamp of 2**48 or more.
-WITH_KNOWN_BUGS = False
 FED: Counter = Counter()               # fuzzed datagrams fed, by link end, in this process (for reports)
 
 
@@ -287,9 +285,6 @@ def _special_integer(src, cls, name: str, ctype: str) -> int | None:
     if name == "base_mode":
         return choice(src, (1, 0, 129, 217, integer_of(src, ctype)))
     if name == "initial_timestamp":
-        if not WITH_KNOWN_BUGS:
-            return weighted(src, [(3, wall_timestamp() + src.integer(-10 ** 7, 10 ** 7)), (1, 0),
-                                  (1, src.integer(0, TIMESTAMP_MAX - 10 ** 9))])
         return weighted(src, [(3, wall_timestamp() + src.integer(-10 ** 7, 10 ** 7)), (1, 0),
                               (1, choice(src, (TIMESTAMP_MAX, TIMESTAMP_MAX + 1, (1 << 64) - 1))),
                               (1, integer_of(src, ctype))])
@@ -524,11 +519,6 @@ class Problem:
     context: str = ""
     message: object = None          # the message a handler raised on
 
-    @property
-    def known(self) -> str | None:
-        """The name of the reported bug this is, if it is one (KNOWN_BUGS)."""
-        return next((name for name, is_it in KNOWN_BUGS.items() if is_it(self)), None)
-
     def __str__(self) -> str:
         rep = f"{self.kind}: {self.text}"
         if self.datagram is not None:
@@ -536,32 +526,6 @@ class Problem:
         if self.context:
             rep += f"\n  {self.context}"
         return rep
-
-
-def _is_message_id_bug(p: Problem) -> bool:
-    m = p.message
-    return (p.kind == "handler" and m is not None and m.get_type() in ("COMMAND_LONG", "COMMAND_INT")
-            and m.command in (mavlink.MAV_CMD_GET_MESSAGE_INTERVAL, mavlink.MAV_CMD_REQUEST_MESSAGE)
-            and "struct.error" in p.text)
-
-
-# Bugs found by these fuzzers and reported (each reproduced by a strict xfail test in test_fuzz_links.py). The
-# tests tolerate them, and only them, so that they keep guarding everything else; remove an entry with its fix.
-KNOWN_BUGS = {
-    # GET_MESSAGE_INTERVAL (param1) or REQUEST_MESSAGE of MESSAGE_INTERVAL (param2) for a message id outside
-    # 0..65535: MESSAGE_INTERVAL.message_id is a uint16, packing it raises struct.error, no COMMAND_ACK is sent.
-    "message-id-beyond-uint16": _is_message_id_bug,
-    # SETUP_SIGNING with initial_timestamp >= 2**48 (generated only WITH_KNOWN_BUGS): signatures carry 48 bits
-    # (and from 2**64 - 1 on, packing the timestamp raises struct.error in the handler and in every later send).
-    "signing-timestamp-beyond-48-bits": lambda p: (
-        (p.kind == "liveness" and p.text.startswith("signing timestamp"))
-        or (p.kind in ("crash", "handler") and "struct.error" in p.text
-            and ("in _sign" in p.text or "sign_packet" in p.text))),
-    # After a landing, the auto-disarm (COM_DISARM_LND) fires while the vehicle is off the ground (lifted, e.g. by
-    # a USER_1 force): FlightStack.update raises Refused("disarm refused: vehicle is flying") out of the control step.
-    "auto-disarm-off-the-ground": lambda p: p.kind == "crash" and "disarm refused: vehicle is flying" in p.text
-                                            and "in update" in p.text,
-}
 
 
 def report(problems: list[Problem], limit: int = 5) -> str:
@@ -656,12 +620,6 @@ class GcsOp:
         return f"{self.kind}({self.value})"
 
 
-def _signs_beyond_48_bits(data: bytes) -> bool:
-    """The datagram holds a SETUP_SIGNING with an initial timestamp of 2**48 or more (a known bug's trigger)."""
-    return b"\x00\x01\x00" in data and any(m.get_type() == "SETUP_SIGNING" and m.initial_timestamp > TIMESTAMP_MAX
-                                            for m in _parse_all(data))
-
-
 MISSION_COMMANDS = (16, 19, 21, 22, MAV_CMD_USER_1, MAV_CMD_USER_2)
 ITEM_MESSAGES = (mavlink.MAVLink_mission_item_int_message,) * 4 + (mavlink.MAVLink_mission_item_message,)
 FLIGHT_COMMANDS = (mavlink.MAV_CMD_COMPONENT_ARM_DISARM, mavlink.MAV_CMD_NAV_TAKEOFF, mavlink.MAV_CMD_MISSION_START,
@@ -721,8 +679,6 @@ def gcs_ops(src, instance: int, n: int) -> list[GcsOp]:
 
     def send(data: bytes) -> None:
         nonlocal count
-        if not WITH_KNOWN_BUGS and _signs_beyond_48_bits(data):
-            return                              # (a damaged frame can carry such a timestamp with a good CRC)
         ops.append(GcsOp("datagram", peer.endpoint, peer.addr, data))
         count += 1
 

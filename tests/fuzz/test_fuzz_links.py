@@ -6,8 +6,8 @@ what they cannot read, apply only valid answers and still read a valid frame aft
 Each link is fuzzed twice: with hypothesis (derandomized, so CI is repeatable; a failure is shrunk to a
 minimal batch and printed as datagram bytes) and with a seeded generator over the same inputs (more of
 them for the time). benchmarks/bench_fuzz.py runs the seeded generator over hundreds of thousands.
-The inputs and harnesses are in linkfuzz.py; bugs these found that are not fixed yet are reproduced at the
-end of this file as strict xfail tests (and tolerated, by name, in the fuzz runs: linkfuzz.KNOWN_BUGS).
+The inputs and harnesses are in linkfuzz.py; the bugs these found are reproduced at the end of this file,
+as regression tests of their fixes.
 """
 from __future__ import annotations
 
@@ -29,13 +29,8 @@ SEEDED_HIL_DATAGRAMS = 2000
 HIL_FUZZ = settings(FUZZ, max_examples=50)
 
 
-def unknown(problems: list[lf.Problem]) -> list[lf.Problem]:
-    return [p for p in problems if p.known is None]
-
-
 def assert_no_problems(problems: list[lf.Problem]) -> None:
-    bad = unknown(problems)
-    assert not bad, f"{len(bad)} problems:\n{lf.report(bad)}"
+    assert not problems, f"{len(problems)} problems:\n{lf.report(problems)}"
 
 
 # ---- the GCS link -------------------------------------------------------------------------------------
@@ -131,14 +126,11 @@ def test_hil_link_seeded_fuzz_both_ends():
         server.close()
 
 
-# ---- bugs the fuzzers found (reported in issue 10; remove the xfail and the KNOWN_BUGS entry with the fix) ---
+# ---- bugs the fuzzers found, fixed: their reproductions ------------------------------------------------
 
 GS = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
 
 
-@pytest.mark.xfail(strict=True, reason="bug: SETUP_SIGNING's initial_timestamp is taken beyond the 48 bits a "
-                                       "signature carries (2**48: no signed message is ever accepted again; "
-                                       "2**64-1: struct.error in the handler and in every later send)")
 @pytest.mark.parametrize("timestamp", [1 << 48, (1 << 64) - 1])
 def test_setup_signing_with_a_timestamp_beyond_48_bits_leaves_the_vehicle_reachable(timestamp):
     h = lf.GcsHarness(0)
@@ -148,9 +140,6 @@ def test_setup_signing_with_a_timestamp_beyond_48_bits_leaves_the_vehicle_reacha
     assert not h.problems, lf.report(h.problems)
 
 
-@pytest.mark.xfail(strict=True, reason="bug: a message id beyond uint16 in GET_MESSAGE_INTERVAL or in "
-                                       "REQUEST_MESSAGE(MESSAGE_INTERVAL) raises struct.error in the handler "
-                                       "(MESSAGE_INTERVAL.message_id is uint16): no COMMAND_ACK")
 @pytest.mark.parametrize("params", [(mavlink.MAV_CMD_GET_MESSAGE_INTERVAL, 70000.0, 0.0),
                                     (mavlink.MAV_CMD_REQUEST_MESSAGE, 244.0, 100000.0)])
 def test_a_message_interval_request_for_a_message_id_beyond_uint16_is_answered(params):
@@ -166,9 +155,6 @@ def test_a_message_interval_request_for_a_message_id_beyond_uint16_is_answered(p
     assert [a.command for a in acks] == [command]
 
 
-@pytest.mark.xfail(strict=True, reason="bug: the auto-disarm after a landing (COM_DISARM_LND) fires while the "
-                                       "vehicle is off the ground and FlightStack.update raises Refused out of the "
-                                       "control step (the timer is then gone: it never disarms)")
 def test_the_auto_disarm_after_landing_never_raises_out_of_the_control_step():
     h = lf.GcsHarness(0)
     takeoff = GS.command_long_encode(1, 1, mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 0, 1.0).pack(GS)
