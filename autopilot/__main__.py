@@ -32,8 +32,12 @@ def log(msg: str) -> None:
 def _fly_frames(frames, stack: FlightStack, gcs: GroundLink, hil: HilClient, failsafes: Failsafes,
                 tel=None) -> None:
     """One control step per frame: update, telemetry, streams and world commands, then the actuators.
-    A stale frame (its time does not advance) is answered with the command in force and not flown."""
+    A stale frame (its time does not advance) or one with a non-finite state is answered with the command
+    in force and not flown."""
     for t_us, meas in frames:
+        if meas is None:                      # not finite (HilClient counted it)
+            hil.send_actuators(t_us, stack.motor_cmd)
+            continue
         if not failsafes.sensor_frame(t_us):
             if failsafes.stale_frames <= 10 or failsafes.stale_frames % 1000 == 0:
                 log(f"stale sensor frame t={t_us * 1e-6:.3f} s ({failsafes.stale_frames} so far): answered, not flown")
@@ -184,7 +188,8 @@ def main(argv=None) -> int:
     ru = resource.getrusage(resource.RUSAGE_SELF)
     log(f"cpu {ru.ru_utime:.2f} s user, {ru.ru_stime:.2f} s system; "
         f"{ru.ru_nvcsw} voluntary, {ru.ru_nivcsw} involuntary context switches")
-    log(f"exit: {hil.frames} frames, bad HIL frames {hil.bad_frames}, bad GCS frames {gcs.bad_frames}, "
+    log(f"exit: {hil.frames} frames, bad HIL frames {hil.bad_frames}, HIL datagrams from strangers {hil.strangers}, "
+        f"bad GCS frames {gcs.bad_frames}, "
         f"GCS messages for another system {gcs.not_for_us}, refused unsigned or badly signed {gcs.signing_refused}, "
         f"stale sensor frames {failsafes.stale_frames}, sensor losses {failsafes.sensor_losses}")
     gcs.close()

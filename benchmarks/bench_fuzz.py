@@ -106,7 +106,7 @@ def main() -> int:
     print(f"HIL link, autopilot side: {h['client']:,} datagrams in {h['client_s']:.1f} s "
           f"({h['client'] / h['client_s']:,.0f}/s), each followed by a valid frame: {h['client_frames']:,} frames "
           f"read, {h['client_bad']:,} bad counted")
-    print(f"  observations: {h['non_finite']:,} frames with a NaN/inf measurement passed on (valid ODOMETRY "
+    print(f"  observations: {h['non_finite']:,} frames with a NaN/inf state answered, not flown (valid ODOMETRY "
           f"with such values), {h['dropped']:,} ODOMETRY not read of datagrams with several, {h['reordered']:,} "
           f"datagrams read out of order")
     print(f"HIL link, SITL side: {h['server']:,} datagrams in {h['server_s']:.1f} s "

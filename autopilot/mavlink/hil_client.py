@@ -39,6 +39,7 @@ class HilClient:
         self.last_wake = 0.0
         self.frames = 0
         self.bad_frames = 0
+        self.strangers = 0          # datagrams from anyone but the simulator, ignored
         self.sonar_m: float | None = None
         self.sysid = sysid
         self.seq = 0
@@ -64,7 +65,7 @@ class HilClient:
             pass      # the simulator is not up yet
 
     def receive(self, flags: int = socket.MSG_DONTWAIT) -> list[tuple[int, np.ndarray]]:
-        """Frames that arrived: (t_us, measurement) for each ODOMETRY.
+        """Frames that arrived from the simulator: (t_us, measurement or None if not finite) for each ODOMETRY.
 
         Returns as soon as a datagram held a frame: in lockstep there is never a second one waiting,
         and not asking again saves a failing recvfrom per frame. A plain frame is read by the compiled
@@ -73,27 +74,47 @@ class HilClient:
         frames = []
         while not frames:
             try:
-                n, _addr = self.sock.recvfrom_into(self._in, 0, flags)
+                n, addr = self.sock.recvfrom_into(self._in, 0, flags)
             except (BlockingIOError, socket.timeout, InterruptedError):
                 return frames
             except OSError:
                 return frames
+            if addr != self.sim_addr:       # only the simulator's frames are flown
+                self._ignore(addr)
+                continue
             t_us = hil_codec.unpack_sensor_frame(self._in, n, self._scratch, self._odometry)
             if t_us >= 0:
-                self.frames += 1
                 sonar = self._odometry[hil_codec.O_SONAR_M]
                 if sonar == sonar:          # not NaN: a DISTANCE_SENSOR came with the frame
                     self.sonar_m = sonar
-                return [(t_us, self.estimator.on_odometry_vector(self._odometry))]
+                self._frame(frames, t_us, self.estimator.on_odometry_vector(self._odometry))
+                if frames:
+                    return frames
+                continue
             self._receive_general(bytes(self._in[:n]), frames)
         return frames
+
+    def _frame(self, frames: list, t_us: int, measurement: np.ndarray) -> None:
+        """(t_us, measurement), or (t_us, None) when the state is not finite: such a frame is answered (the
+        lockstep waits for it) but not flown, and counted as bad."""
+        self.frames += 1
+        if not np.isfinite(measurement).all():
+            measurement = None
+            self.bad_frames += 1
+            if self.bad_frames <= 10 or self.bad_frames % 1000 == 0:
+                self.log(f"HIL frame t={t_us * 1e-6:.3f} s with a non-finite state: not flown ({self.bad_frames} bad)")
+        frames.append((t_us, measurement))
+
+    def _ignore(self, addr) -> None:
+        self.strangers += 1
+        if self.strangers <= 10 or self.strangers % 1000 == 0:
+            self.log(f"HIL datagram from {addr[0]}:{addr[1]}, not the simulator, ignored ({self.strangers} so far)")
 
     def _receive_general(self, data: bytes, frames: list) -> None:
         known, rest = self.fast.unpack(data)
         for msg_id, _, _, msg in known:
             if msg_id == _ODOMETRY:
-                frames.append((int(msg.time_usec), self.estimator.on_odometry(msg)))
-                self.frames += 1
+                self._frame(frames, int(msg.time_usec), self.estimator.on_odometry(msg))
             elif msg_id == _DISTANCE:
                 self.sonar_m = msg.current_distance * 0.01
         if not rest:
@@ -110,8 +131,7 @@ class HilClient:
         for msg in msgs:
             kind = msg.get_type()
             if kind == "ODOMETRY":
-                frames.append((int(msg.time_usec), self.estimator.on_odometry(msg)))
-                self.frames += 1
+                self._frame(frames, int(msg.time_usec), self.estimator.on_odometry(msg))
             elif kind == "DISTANCE_SENSOR":
                 self.sonar_m = msg.current_distance * 0.01
             elif kind == "COMMAND_ACK" and msg.result != mavlink.MAV_RESULT_ACCEPTED:

@@ -907,12 +907,12 @@ class HilClientHarness:
 
     def __init__(self):
         self.logs: list[str] = []
-        self.client = HilClient(9, 1, log=self.logs.append)    # sim port 9 (discard): nothing is sent there here
-        self.addr = self.client.sock.getsockname()
         self.sim = _loopback_socket()
+        self.client = HilClient(self.sim.getsockname()[1], 1, log=self.logs.append)   # frames only from its simulator
+        self.addr = self.client.sock.getsockname()
         self.problems: list[Problem] = []
         self.datagrams = 0
-        self.non_finite = 0              # frames whose measurement was not finite (passed to the controller)
+        self.non_finite = 0              # frames whose state was not finite (answered, not flown: measurement None)
         self.dropped = 0                 # ODOMETRY frames pymavlink reads in a datagram and the client did not
         self.reordered = 0               # datagrams whose frames were returned in another order than sent
         self._t_us = 0
@@ -952,7 +952,9 @@ class HilClientHarness:
                                                       "lost", data))
         self.dropped += len(rest)
         self.reordered += got != [t for t in expected if t in got]
-        self.non_finite += sum(not np.all(np.isfinite(m)) for _, m in frames)
+        if any(m is not None and not np.all(np.isfinite(m)) for _, m in frames):
+            self.problems.append(Problem("invariant", "a non-finite measurement was passed on to be flown", data))
+        self.non_finite += sum(m is None for _, m in frames)
         self.check_alive(data)
 
     def check_alive(self, after: bytes | None = None) -> None:
