@@ -13,6 +13,15 @@ off that core: the children's Zenoh threads, and this process's own threads from
 pinning, each busy-polls for the other's answer for that long on two cores (85x without
 telemetry), but starves any other Python process on the machine (with a capture: 19x), so it is
 for benchmarks and headless runs.
+
+Stopping (`Stack.stop`) never raises: SIGTERM to each child, up to STOP_TERM_WAIT_S for them to
+exit, then SIGKILL for any still running (named in the log), up to STOP_KILL_WAIT_S more; a child
+that survives even that is named and left (it also has PR_SET_PDEATHSIG).
+
+Signing: with `StackConfig.signing_key` the autopilot gets `--signing-key` and a `--signing-state`
+file outside the user's home: `StackConfig.signing_state`, or else
+<tmp>/spider-sitl-<uid>/signing-timestamp-i<i> (one per instance, so the timestamp still persists
+from one stack of that instance to the next).
 """
 from __future__ import annotations
 
@@ -22,8 +31,10 @@ import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
 from spider_link.affinity import keep_helpers_off
 from spider_link.contract import LOOPBACK, MAX_INSTANCE, check_instance, instance_ports
@@ -31,6 +42,10 @@ from spider_link.contract import LOOPBACK, MAX_INSTANCE, check_instance, instanc
 PR_SET_PDEATHSIG = 1
 _START_CPUS = os.sched_getaffinity(0)     # before any Stack narrows this process's threads
 MAV_STATE_STANDBY = 3
+READY_TIMEOUT_S = 60.0        # Stack.start: how long the children get to say STANDBY (8 stacks starting on 2 cores,
+                              # each child's Zenoh connect allowed spider_bus.router.CONNECT_TIMEOUT_S)
+STOP_TERM_WAIT_S = 10.0       # Stack.stop: how long the children get to exit after SIGTERM
+STOP_KILL_WAIT_S = 5.0        # and after SIGKILL
 
 
 def _child_setup(cpus: int | set[int] | None = None):
@@ -106,6 +121,19 @@ class StackConfig:
     spin_us: float = 0.0          # lockstep unpinned: busy-poll this long before blocking (e.g. 300)
     zenoh_connect: str | None = None     # join this router instead of embedding one
     telemetry: bool = True               # Zenoh telemetry from both processes
+    signing_key: str | None = None       # MAVLink 2 signing passphrase for the autopilot's ground links
+    signing_state: str | None = None     # its timestamp file (default: default_signing_state(instance))
+
+
+def default_signing_state(instance: int) -> Path:
+    """<tmp>/spider-sitl-<uid>/signing-timestamp-i<i>: the launcher's signing timestamp file, in a
+    directory only this user can write (not the user's home, where spider-autopilot's own default is)."""
+    d = Path(tempfile.gettempdir()) / f"spider-sitl-{os.getuid()}"
+    d.mkdir(mode=0o700, exist_ok=True)
+    st = d.lstat()
+    if not d.is_dir() or d.is_symlink() or st.st_uid != os.getuid() or st.st_mode & 0o022:
+        raise StackError(f"{d} is not a private directory of this user: refusing to keep the signing state there")
+    return d / f"signing-timestamp-i{instance}"
 
 
 class StackError(RuntimeError):
@@ -125,7 +153,7 @@ class Stack:
         self.on_bus = on_bus
         self.endpoint: str | None = None
 
-    def start(self, ready_timeout_s: float = 30.0) -> "Stack":
+    def start(self, ready_timeout_s: float = READY_TIMEOUT_S) -> "Stack":
         c = self.config
         try:
             check_instance(c.instance)
@@ -140,6 +168,9 @@ class Stack:
         ap = [sys.executable, "-m", "autopilot", "--instance", str(c.instance), "--controller", c.controller]
         if c.params_file:
             ap += ["--params", c.params_file]
+        if c.signing_key is not None:
+            state = c.signing_state or str(default_signing_state(c.instance))
+            ap += ["--signing-key", c.signing_key, "--signing-state", state]
         if c.telemetry:
             from spider_bus.keys import default_endpoint
             self.endpoint = c.zenoh_connect or default_endpoint(c.instance)
@@ -175,7 +206,7 @@ class Stack:
         from spider_bus.router import BusUnavailable, open_session, start_router
         try:
             if self.config.zenoh_connect:
-                open_session(self.endpoint, timeout_s=2.0).close()     # fail early if unreachable
+                open_session(self.endpoint).close()     # fail early (router.CONNECT_TIMEOUT_S) if unreachable
             else:
                 self.router = start_router(self.endpoint)
         except BusUnavailable as exc:
@@ -214,17 +245,33 @@ class Stack:
             if code is not None:
                 raise StackError(f"{name} (pid {p.pid}) exited with code {code}")
 
-    def stop(self, timeout_s: float = 5.0) -> None:
-        for p in self.procs.values():
-            if p.poll() is None:
-                p.send_signal(signal.SIGTERM)
-        deadline = time.monotonic() + timeout_s
-        for p in self.procs.values():
-            try:
-                p.wait(max(deadline - time.monotonic(), 0.01))
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait(2.0)
+    def stop(self, timeout_s: float = STOP_TERM_WAIT_S) -> None:
+        """SIGTERM every child still running, wait up to timeout_s for all of them, SIGKILL the ones
+        left (each named in the log) and wait up to STOP_KILL_WAIT_S more. Never raises (but passes
+        on a KeyboardInterrupt, after killing what is still running); idempotent."""
+        live = {name: p for name, p in self.procs.items() if p.poll() is None}
+        try:
+            for p in live.values():
+                _signal(p, signal.SIGTERM)
+            deadline = time.monotonic() + timeout_s
+            for p in live.values():
+                _wait(p, deadline - time.monotonic())
+            left = {name: p for name, p in live.items() if p.poll() is None}
+            for name, p in left.items():
+                self.log(f"{name} (pid {p.pid}) still running {timeout_s:g} s after SIGTERM: killing it (SIGKILL)")
+                _signal(p, signal.SIGKILL)
+            deadline = time.monotonic() + STOP_KILL_WAIT_S
+            for name, p in left.items():
+                if not _wait(p, deadline - time.monotonic()):
+                    self.log(f"{name} (pid {p.pid}) still running {STOP_KILL_WAIT_S:g} s after SIGKILL; left behind")
+        except KeyboardInterrupt:
+            for p in live.values():
+                _signal(p, signal.SIGKILL)
+            raise
+        except Exception as exc:        # stopping must not turn a finished job into a traceback
+            self.log(f"while stopping the stack: {type(exc).__name__}: {exc}")
+            for p in live.values():
+                _signal(p, signal.SIGKILL)
 
     def close_bus(self) -> None:
         """Stop the embedded router (after whoever listens on it has finished)."""
@@ -238,6 +285,23 @@ class Stack:
     def __exit__(self, *exc) -> None:
         self.stop()
         self.close_bus()
+
+
+def _signal(p: subprocess.Popen, sig: int) -> None:
+    try:
+        if p.poll() is None:
+            p.send_signal(sig)
+    except OSError:
+        pass                    # it went away meanwhile
+
+
+def _wait(p: subprocess.Popen, timeout_s: float) -> bool:
+    """Wait up to timeout_s (at least a moment) for p to exit; True if it did."""
+    try:
+        p.wait(max(timeout_s, 0.01))
+        return True
+    except subprocess.TimeoutExpired:
+        return False
 
 
 def supervise(stack: Stack, on_ready=None) -> int:

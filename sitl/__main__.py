@@ -10,7 +10,7 @@ import sys
 from spider_link.affinity import keep_helpers_off, pin_main_thread
 from spider_link.contract import HIL_BASE_PORT, LOOPBACK, PERTURBATION_FIELDS, ZENOH_BASE_PORT, instance_ports
 
-from .hil_server import HilServer, StallTimeout
+from .hil_server import PEER_TIMEOUT_S, HilServer, StallTimeout
 from .rigid_body import initial_state
 from .sensors import SensorNoise, Sensors
 from .vehicle import Vehicle
@@ -49,6 +49,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--control-rate", type=float, default=200.0, help="sensor frame / control rate [Hz]")
     ap.add_argument("--stall-warn", type=float, default=1.0, help="warn when a lockstep step waits longer [s wall]")
     ap.add_argument("--stall-timeout", type=float, default=0.0, help="exit when a lockstep step waits longer [s wall] (0 = never)")
+    ap.add_argument("--peer-timeout", type=float, default=PEER_TIMEOUT_S,
+                    help="the HIL session's takeover rule: another address becomes the peer only after the peer "
+                         f"has been silent this long [s wall] and only with a HEARTBEAT (default {PEER_TIMEOUT_S:g})")
     ap.add_argument("--perturb", type=parse_perturbation, default=Perturbation(), help="e.g. thrust=1.3,torque=1.3")
     ap.add_argument("--seed", type=int, default=0, help="sensor noise seed")
     ap.add_argument("--noise", action="store_true", help="enable the default sensor noise and bias")
@@ -72,9 +75,9 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     physics_dt_us = int(round(1e6 / args.physics_rate))
     control_dt_us = int(round(1e6 / args.control_rate))
-    if control_dt_us % physics_dt_us or args.speed < 0 or args.stall_warn <= 0:
-        print("spider-sitl: the control period must be a multiple of the physics step, --speed >= 0, --stall-warn > 0",
-              file=sys.stderr)
+    if control_dt_us % physics_dt_us or not args.speed >= 0 or not args.stall_warn > 0 or not args.peer_timeout > 0:
+        print("spider-sitl: the control period must be a multiple of the physics step, --speed >= 0, --stall-warn > 0, "
+              "--peer-timeout > 0", file=sys.stderr)
         return 2
     noise = SensorNoise(0.005, 0.002, 0.05, 0.02, 0.05, 0.01) if args.noise else SensorNoise()
     vehicle = Vehicle(VehicleParams(motor_tau_s=args.motor_tau), args.perturb, physics_dt_us, initial_state())
@@ -83,7 +86,7 @@ def main(argv=None) -> int:
         server = HilServer(vehicle, Sensors(noise, args.seed), port, control_dt_us, lockstep=not args.realtime,
                            speed=args.speed, stall_warn_s=args.stall_warn, stall_timeout_s=args.stall_timeout,
                            sonar=args.sonar, duration_s=args.duration,
-                           spin_s=args.spin_us * 1e-6)
+                           spin_s=args.spin_us * 1e-6, peer_timeout_s=args.peer_timeout)
     except OSError as exc:
         print(f"spider-sitl: cannot bind udp {LOOPBACK}:{port}: {exc}", file=sys.stderr)
         return 1
@@ -125,7 +128,8 @@ def main(argv=None) -> int:
     server.log(f"cpu {ru.ru_utime:.2f} s user, {ru.ru_stime:.2f} s system; "
                f"{ru.ru_nvcsw} voluntary, {ru.ru_nivcsw} involuntary context switches")
     server.log(f"exit: {stats.frames} frames, sim {sim_s:.3f} s in {span:.3f} s wall ({rtf:.1f}x real time), "
-               f"missed {stats.missed}, stalls {stats.stalls}, bad frames {stats.bad_frames}, commands {stats.commands}")
+               f"missed {stats.missed}, stalls {stats.stalls}, bad frames {stats.bad_frames}, commands {stats.commands}, "
+               f"ignored {stats.ignored} datagrams from other addresses, takeovers {stats.takeovers}")
     return code
 
 

@@ -16,6 +16,17 @@ message stamped t_k arrives; a wait longer than stall_warn is reported on stderr
 stall_timeout (if set) the SITL exits with an error. It never substitutes zero motors.
 Real time: frames are paced by the wall clock; an actuator message that is late holds the last
 command and counts as a missed frame.
+
+The session belongs to its peer (DESIGN.md "Links"). It opens with the first autopilot HEARTBEAT
+(the autopilot wakes its simulator with HEARTBEATs, as PX4 does; a ground station's, with
+MAV_AUTOPILOT_INVALID, does not count); from then on every datagram from
+another address is ignored (not parsed, not answered) and counted, with a log line naming the
+sender for the first IGNORED_LOG_FIRST and every IGNORED_LOG_EVERY-th. The takeover rule: a new
+address becomes the peer only when the peer has been silent for at least `peer_timeout_s` of wall
+time (default PEER_TIMEOUT_S = 5 s, longer than the default stall warning of 1 s: a peer that is
+merely slow or SIGSTOPped for a few seconds keeps its session) AND the newcomer sends a HEARTBEAT,
+which is what a restarted autopilot does while it waits for frames. The frame being waited for is
+then sent again to the new peer (the same bytes: nothing is sampled twice).
 """
 from __future__ import annotations
 
@@ -37,6 +48,9 @@ from .vehicle import Vehicle
 from .world import apply_world_command
 
 LOCKSTEP_POLL_S = 0.05              # how often a lockstep wait looks up (stall reports, signals)
+PEER_TIMEOUT_S = 5.0                # takeover rule: the peer silent this long [s wall] and a HEARTBEAT from the newcomer
+IGNORED_LOG_FIRST = 5               # log lines for datagrams from other addresses: the first few,
+IGNORED_LOG_EVERY = 1000            # then every 1000th
 
 
 class StallTimeout(RuntimeError):
@@ -50,6 +64,8 @@ class LinkStats:
     stalls: int = 0
     bad_frames: int = 0
     commands: int = 0
+    ignored: int = 0                  # datagrams from addresses other than the peer's
+    takeovers: int = 0                # new peers by the takeover rule (a restarted autopilot)
     first_frame_wall: float | None = None
     last_frame_wall: float | None = None
 
@@ -58,7 +74,7 @@ class HilServer:
     def __init__(self, vehicle: Vehicle, sensors: Sensors, port: int, control_dt_us: int = 5000,
                  lockstep: bool = True, speed: float = 0.0, stall_warn_s: float = 1.0,
                  stall_timeout_s: float = 0.0, sonar: bool = True, duration_s: float = 0.0,
-                 host: str = LOOPBACK, log=None, spin_s: float = 0.0):
+                 host: str = LOOPBACK, log=None, spin_s: float = 0.0, peer_timeout_s: float = PEER_TIMEOUT_S):
         if control_dt_us % vehicle.physics_dt_us:
             raise ValueError("control period must be a multiple of the physics step")
         self.vehicle = vehicle
@@ -70,6 +86,9 @@ class HilServer:
         self.speed = speed
         self.stall_warn_s = stall_warn_s
         self.stall_timeout_s = stall_timeout_s
+        if not peer_timeout_s > 0:
+            raise ValueError("the peer timeout must be > 0")
+        self.peer_timeout_s = peer_timeout_s
         self.sonar = sonar
         self.duration_us = int(duration_s * 1e6)
         self.log = log or (lambda msg: print(f"spider-sitl: {msg}", file=sys.stderr, flush=True))
@@ -87,6 +106,8 @@ class HilServer:
         self._sensor = np.zeros(SENSOR_LEN)
         self._controls = np.zeros(4)
         self.peer: tuple[str, int] | None = None
+        self._peer_heard = 0.0        # monotonic time of the peer's last datagram
+        self._frame_n = 0             # length of the last frame in self._out (sent again after a takeover)
         self.stats = LinkStats()
         self.motor_cmd = np.zeros(4)
         self._got_actuators_for: int | None = None
@@ -107,22 +128,58 @@ class HilServer:
             return False
         except OSError:
             return False              # ICMP port unreachable from a peer that went away
+        if addr != self.peer:
+            self._from_other(n, addr)
+            return True
+        self._peer_heard = time.monotonic()
         t_us = hil_codec.unpack_actuator_frame(self._in, n, self._scratch, self._controls)
         if t_us >= 0:                 # the lockstep answer, read by the compiled codec
-            self._apply_actuators(self._controls, t_us, addr)
+            self._apply_actuators(self._controls, t_us)
         else:
             self._handle(bytes(self._in[:n]), addr)
         return True
 
-    def _new_peer(self, addr) -> None:
-        if self.peer is None:
-            self.log(f"peer {addr[0]}:{addr[1]} connected")
-        self.peer = addr
+    # ---- the session: who the peer is ------------------------------------------------------------
+    def _from_other(self, n: int, addr) -> None:
+        """A datagram from an address that is not the peer: it opens the session (no peer yet) or
+        takes it over (the peer silent for peer_timeout_s) if it holds a HEARTBEAT; else it is
+        ignored and counted. Nothing of it is parsed unless it could take the session."""
+        now = time.monotonic()
+        silent_s = now - self._peer_heard
+        if (self.peer is None or silent_s >= self.peer_timeout_s) and self._holds_heartbeat(bytes(self._in[:n])):
+            self._set_peer(addr, now, silent_s)
+            return
+        self.stats.ignored += 1
+        k = self.stats.ignored
+        if k <= IGNORED_LOG_FIRST or k % IGNORED_LOG_EVERY == 0:
+            whose = f"the session of {_fmt(self.peer)}" if self.peer else "no session yet, it opens with a HEARTBEAT"
+            self.log(f"ignored a datagram from {_fmt(addr)} ({whose}; ignored so far: {k})")
+
+    def _holds_heartbeat(self, data: bytes) -> bool:
+        """An autopilot's HEARTBEAT (not a ground station's: MAV_AUTOPILOT_INVALID) is in the datagram."""
+        try:
+            msgs, _ = parse_datagram(self.mav, data)
+        except Exception:
+            return False
+        return any(m.get_type() == "HEARTBEAT" and m.autopilot != mavlink.MAV_AUTOPILOT_INVALID for m in msgs)
+
+    def _set_peer(self, addr, now: float, silent_s: float) -> None:
+        old, self.peer, self._peer_heard = self.peer, addr, now
+        if old is None:
+            self.log(f"peer {_fmt(addr)} connected (its HEARTBEAT opened the session)")
+            return
+        self.stats.takeovers += 1
+        self.log(f"peer {_fmt(old)} silent for {silent_s:.1f} s (takeover after {self.peer_timeout_s:g} s): "
+                 f"{_fmt(addr)} takes the session over with a HEARTBEAT")
+        if self._frame_n:                 # the frame being waited for goes to the new peer
+            try:
+                self.sock.sendto(self._out_view[:self._frame_n], addr)
+            except OSError:
+                pass
 
     def _handle(self, data: bytes, addr) -> None:
-        """The general path: every message pymavlink knows, and a report of what is malformed."""
-        if self.peer is None:
-            self._new_peer(addr)
+        """The general path (the peer's datagrams only): every message pymavlink knows, and a report
+        of what is malformed."""
         known, rest = self.fast.unpack(data)
         for msg_id, _, _, msg in known:
             if msg_id == mavlink.MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS:
@@ -155,12 +212,10 @@ class HilServer:
         if not (0.0 <= c[0] <= 1.0 and 0.0 <= c[1] <= 1.0 and 0.0 <= c[2] <= 1.0 and 0.0 <= c[3] <= 1.0):
             self._bad(f"HIL_ACTUATOR_CONTROLS out of [0, 1] or NaN: {list(c[:4])} (ignored)")
             return                     # (NaN fails every comparison)
-        self._apply_actuators(c, int(msg.time_usec), addr)
+        self._apply_actuators(c, int(msg.time_usec))
 
-    def _apply_actuators(self, controls, t_us: int, addr) -> None:
-        """The answer for t_us: motor commands from controls[0..3] (checked in [0, 1]); its sender is the peer."""
-        if self.peer != addr:
-            self._new_peer(addr)
+    def _apply_actuators(self, controls, t_us: int) -> None:
+        """The peer's answer for t_us: motor commands from controls[0..3] (checked in [0, 1])."""
         self.motor_cmd = np.multiply(controls[:4], hil_codec.MOTOR_CMD_FULL_SCALE)
         self._got_actuators_for = t_us
 
@@ -191,12 +246,12 @@ class HilServer:
                                                 mavlink.MAV_COMP_ID_SYSTEM_CONTROL, t_us, sensor, v.state,
                                                 self.sonar)
         self.seq = (self.seq + frames) & 0xFF
+        self._frame_n = n
         return self._out_view[:n]
 
     # ---- the loop -------------------------------------------------------------------------------
     def run(self) -> LinkStats:
-        self.log("waiting for the autopilot's heartbeat on udp "
-                 f"{self.sock.getsockname()[0]}:{self.sock.getsockname()[1]}")
+        self.log(f"waiting for the autopilot's heartbeat on udp {_fmt(self.sock.getsockname())}")
         while self.running and self.peer is None:
             self._receive(0.2)
         wall0 = time.monotonic()
@@ -260,12 +315,13 @@ class HilServer:
                     self.stats.stalls += 1
                 warned_at = waited
                 self.log(f"lockstep stall: waiting {waited:.1f} s for the actuator message of "
-                         f"t={t_us * 1e-6:.3f} s (the autopilot is slow or paused)")
+                         f"t={t_us * 1e-6:.3f} s from the peer {_fmt(self.peer)} (slow, paused or gone; "
+                         f"datagrams from other addresses ignored: {self.stats.ignored})")
                 if self.telemetry:
                     self.telemetry.link(t_us, self.stats, self.waiting_s + waited, force=True)
             if self.stall_timeout_s > 0 and waited > self.stall_timeout_s:
-                raise StallTimeout(f"no actuator message for t={t_us * 1e-6:.3f} s after "
-                                   f"{waited:.1f} s (--stall-timeout); giving up")
+                raise StallTimeout(f"no actuator message for t={t_us * 1e-6:.3f} s from the peer "
+                                   f"{_fmt(self.peer)} after {waited:.1f} s (--stall-timeout); giving up")
         waited = time.monotonic() - start
         self.waiting_s += waited
         if warned_at:
@@ -291,3 +347,7 @@ class HilServer:
 
     def close(self) -> None:
         self.sock.close()
+
+
+def _fmt(addr) -> str:
+    return f"{addr[0]}:{addr[1]}"

@@ -67,10 +67,11 @@ class TelemetryPublisher:
     """Publishes telemetry samples of one process (``source``) of one vehicle instance."""
 
     def __init__(self, instance: int, source: str, connect: str | None = None, *,
-                 open_timeout_s: float = 2.0):
+                 open_timeout_s: float | None = None):
         """Connect to the router at ``connect`` (default: instance's own, ``keys.default_endpoint``).
 
-        Raises spider_bus.BusUnavailable within about ``open_timeout_s`` if it cannot be reached.
+        Raises spider_bus.BusUnavailable within about ``open_timeout_s`` (default
+        ``router.connect_timeout_s()``: 15 s, or SPIDER_ZENOH_TIMEOUT_S) if it cannot be reached.
         """
         make_key(instance, source, "probe")          # validates instance and source
         self.instance = instance

@@ -13,9 +13,22 @@ own RX task, which would drain it, cannot run: after 5 s (``wait_before_close``)
 closes that subscriber's transport and every later sample is lost. Seen with 2 publisher links
 and a capture in the router's process. Subscribe on the router's own session instead
 (``local_router(endpoint)``; gcs.telemetry.capture does this by itself).
+
+Connecting: ``open_session`` waits up to CONNECT_TIMEOUT_S (15 s; the environment variable
+SPIDER_ZENOH_TIMEOUT_S overrides it for every process of a stack, e.g. for tests of an unreachable
+router) and then raises BusUnavailable, which the stack processes turn into one line on stderr and
+exit code 2. It was 2 s (+1 s watchdog): with 8 stacks starting at once on 2 cores, the handshake
+with a starved router took longer, and the SITL died with SIGABRT ("FATAL: exception not
+rethrown"): its abandoned opener thread came back from zenoh.open while the interpreter was
+finalizing, CPython ended the thread with pthread_exit, and that forced unwind met the catch of
+pyo3's trampoline. Now zenoh's own timeout bounds the open, the watchdog waits OPEN_GRACE_S longer,
+and an opener thread that is still inside zenoh after that is waited for at interpreter exit (before
+finalization, bounded by ABANDONED_JOIN_S; past that the process leaves with os._exit, never through
+finalization with a thread inside zenoh).
 """
 from __future__ import annotations
 
+import atexit
 import json
 import os
 import signal
@@ -28,6 +41,25 @@ from .keys import default_endpoint
 
 # scouting is off, so its start-up delay (500 ms by default, paid by every router open) has nothing to wait for
 _NO_SCOUTING = {"multicast": {"enabled": False}, "gossip": {"enabled": False}, "delay": 0}
+
+CONNECT_TIMEOUT_S = 15.0         # how long a session waits for its router (zenoh's connect timeout)
+TIMEOUT_ENV = "SPIDER_ZENOH_TIMEOUT_S"
+OPEN_GRACE_S = 5.0               # the watchdog's margin beyond zenoh's own timeout (a starved machine)
+ABANDONED_JOIN_S = 30.0          # at exit, how long an opener thread still inside zenoh is waited for
+
+
+def connect_timeout_s() -> float:
+    """CONNECT_TIMEOUT_S, or SPIDER_ZENOH_TIMEOUT_S from the environment (seconds, > 0)."""
+    text = os.environ.get(TIMEOUT_ENV)
+    if not text:
+        return CONNECT_TIMEOUT_S
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not 0 < value < 3600:
+        raise ValueError(f"{TIMEOUT_ENV}={text!r}: expected seconds, > 0 and < 3600")
+    return value
 
 
 def log_zenoh_warnings(*, stdout_to_stderr: bool) -> None:
@@ -86,14 +118,18 @@ def start_router(endpoint: str = default_endpoint(0)) -> zenoh.Session:
     return session
 
 
-def open_session(connect: str, *, mode: str = "client", timeout_s: float = 2.0) -> zenoh.Session:
+def open_session(connect: str, *, mode: str = "client", timeout_s: float | None = None) -> zenoh.Session:
     """Open a session to the router at ``connect`` (e.g. ``keys.default_endpoint(0)``).
 
-    Retries for up to ``timeout_s`` (so a router starting at the same time is found), then raises
-    BusUnavailable. A watchdog thread bounds the wait even if the connect itself hangs.
+    Retries for up to ``timeout_s`` (default ``connect_timeout_s()``: 15 s; so a router starting at
+    the same time, or a starved one, is found), then raises BusUnavailable. A watchdog bounds the
+    wait (OPEN_GRACE_S more) even if the connect itself hangs; see the module's docstring for what
+    becomes of an opener thread it gives up on.
     """
     if mode not in ("client", "peer"):
         raise ValueError(f"mode must be 'client' or 'peer', got {mode!r}")
+    if timeout_s is None:
+        timeout_s = connect_timeout_s()
     timeout_ms = max(1, int(timeout_s * 1000))
     conf = _config({
         "mode": mode,
@@ -118,13 +154,28 @@ def open_session(connect: str, *, mode: str = "client", timeout_s: float = 2.0) 
 
     th = threading.Thread(target=opener, name="zenoh-open", daemon=True)
     th.start()
-    th.join(timeout_s + 1.0)
+    th.join(timeout_s + OPEN_GRACE_S)
     if th.is_alive():
         result["abandoned"] = True
-        raise BusUnavailable(f"Zenoh router at {connect} did not answer within {timeout_s + 1.0:.1f} s")
+        atexit.register(_join_abandoned, th)
+        raise BusUnavailable(f"Zenoh router at {connect} did not answer within {timeout_s + OPEN_GRACE_S:.1f} s")
     if "error" in result:
-        raise BusUnavailable(f"cannot reach the Zenoh router at {connect}: {result['error']}") from None
+        raise BusUnavailable(f"cannot reach the Zenoh router at {connect} within {timeout_s:g} s: "
+                             f"{result['error']}") from None
     return result["session"]
+
+
+def _join_abandoned(th: threading.Thread) -> None:
+    """atexit: an opener thread must not come back from zenoh while the interpreter finalizes
+    (pthread_exit through pyo3's frames: SIGABRT). atexit runs before finalization: wait for it
+    here, and if it is still stuck, leave without finalizing."""
+    th.join(ABANDONED_JOIN_S)
+    if th.is_alive():
+        try:
+            sys.stdout.flush()
+            sys.stderr.flush()
+        finally:
+            os._exit(2)
 
 
 def drain_to_router(session: zenoh.Session, timeout_s: float = 5.0) -> None:

@@ -421,7 +421,9 @@ def test_bad_input_never_crashes_a_process(instance):
         assert st.sitl.alive() and st.autopilot.alive()
         st.stop()
         assert st.sitl.p.returncode == 0 and st.autopilot.p.returncode == 0
-    assert "bad MAVLink data" in st.sitl.text(), st.sitl.text()
+    # the SITL's HIL session belongs to the autopilot: what another address sends is ignored, unparsed
+    m = re.search(r"exit: .*\bignored (\d+) datagrams from other addresses, takeovers 0", st.sitl.text())
+    assert m and int(m.group(1)) == 3, st.sitl.text()
     assert "bad MAVLink data on api link" in st.autopilot.text(), st.autopilot.text()
     assert wait_no_processes(instance, 5.0) == {}
 

@@ -228,12 +228,59 @@ def test_schemas_are_draft_2020_12_and_examples_validate():
     jsonschema.Draft202012Validator.check_schema(PERMISSIVE_SCHEMA)
 
 
-def test_unreachable_router_fails_fast_and_clearly():
+def test_unreachable_router_fails_within_the_stated_timeout_and_clearly(monkeypatch):
+    from spider_bus import router
     ep = f"tcp/127.0.0.1:{free_port()}"
     t = time.monotonic()
-    with pytest.raises(BusUnavailable, match="127.0.0.1"):
+    # zenoh's own timeout says "within 1 s"; on a starved machine the watchdog may speak first
+    with pytest.raises(BusUnavailable, match=rf"127\.0\.0\.1.* within (1|{1 + router.OPEN_GRACE_S:.1f}) s"):
+        TelemetryPublisher(0, "sitl", ep, open_timeout_s=1.0)
+    assert 0.9 < time.monotonic() - t < 1.0 + router.OPEN_GRACE_S + 1.0
+    # the default: generous (a starting stack under load), stated, and overridable for every process
+    monkeypatch.delenv(router.TIMEOUT_ENV, raising=False)
+    assert router.connect_timeout_s() == router.CONNECT_TIMEOUT_S == 15.0
+    monkeypatch.setenv(router.TIMEOUT_ENV, "0.5")
+    t = time.monotonic()
+    with pytest.raises(BusUnavailable, match=rf"within (0\.5|{0.5 + router.OPEN_GRACE_S:.1f}) s"):
         TelemetryPublisher(0, "sitl", ep)
-    assert time.monotonic() - t < 3.5
+    assert time.monotonic() - t < 0.5 + router.OPEN_GRACE_S + 1.0
+    for bad in ("0", "-1", "nan", "soon"):
+        monkeypatch.setenv(router.TIMEOUT_ENV, bad)
+        with pytest.raises(ValueError, match=router.TIMEOUT_ENV):
+            router.connect_timeout_s()
+
+
+ABANDONED_OPENER = """
+import socket, sys, time
+import spider_bus.router as r
+r.OPEN_GRACE_S = -0.8           # the watchdog gives up 0.8 s before zenoh's own timeout of 1 s
+class SlowFinalization:         # keeps the interpreter finalizing while zenoh.open comes back
+    def __init__(self):
+        self.sleep = time.sleep
+    def __del__(self):
+        self.sleep(2.0)
+slow = SlowFinalization()
+listener = socket.socket()      # accepts TCP, never speaks Zenoh
+listener.bind(("127.0.0.1", 0))
+listener.listen(4)
+from sitl.__main__ import main
+sys.exit(main(["--instance", sys.argv[1], "--zenoh-connect", f"tcp/127.0.0.1:{listener.getsockname()[1]}"]))
+"""
+
+
+def test_a_connect_the_watchdog_gave_up_on_exits_2_with_a_message_not_sigabrt(instance, tmp_path):
+    """Seen with 8 stacks starting at once: the SITL gave up on a slow Zenoh open and died with
+    SIGABRT ("FATAL: exception not rethrown"): the abandoned opener thread came back from zenoh.open
+    while the interpreter was finalizing. (Without router._join_abandoned this script aborts every
+    time.)"""
+    script = tmp_path / "abandoned_opener.py"
+    script.write_text(ABANDONED_OPENER)
+    res = subprocess.run([sys.executable, str(script), str(instance)], capture_output=True, text=True, timeout=60,
+                         cwd=ROOT, env=dict(os.environ, SPIDER_ZENOH_TIMEOUT_S="1"))
+    assert res.returncode == 2, (res.returncode, res.stderr)
+    ours = [line for line in res.stderr.splitlines() if line.startswith("spider-sitl:")]
+    assert len(ours) == 1 and "spider-sitl: telemetry: Zenoh router at tcp/127.0.0.1:" in ours[0], res.stderr
+    assert "FATAL" not in res.stderr, res.stderr
 
 
 @pytest.mark.parametrize("program", ["spider-sitl", "spider-autopilot"])
@@ -241,9 +288,10 @@ def test_zenoh_warnings_of_the_stack_processes_go_to_stderr(program, instance):
     """Zenoh's own log (here: it cannot reach the router) is on stderr, uncoloured; stdout stays empty."""
     ep = f"tcp/127.0.0.1:{free_port()}"
     exe = os.path.join(os.path.dirname(sys.executable), program)
+    env = {k: v for k, v in os.environ.items() if k not in ("RUST_LOG", "NO_COLOR")}
+    env["SPIDER_ZENOH_TIMEOUT_S"] = "1"
     res = subprocess.run([exe, "--instance", str(instance), "--zenoh-connect", ep],
-                         capture_output=True, text=True, timeout=30,
-                         env={k: v for k, v in os.environ.items() if k not in ("RUST_LOG", "NO_COLOR")})
+                         capture_output=True, text=True, timeout=30, env=env)
     assert res.returncode == 2, (res.returncode, res.stdout, res.stderr)
     assert res.stdout == "", res.stdout
     assert f"{program}: telemetry:" in res.stderr, res.stderr
