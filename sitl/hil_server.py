@@ -33,6 +33,7 @@ from __future__ import annotations
 import socket
 import struct
 import sys
+import threading
 import time
 from dataclasses import dataclass
 
@@ -47,6 +48,7 @@ from .sensors import SENSOR_LEN, Sensors
 from .vehicle import Vehicle
 from .world import apply_world_command
 
+WARM_UP_SLOW_S = 0.5                # a warm-up longer than this is a compilation: say so while it runs
 LOCKSTEP_POLL_S = 0.05              # how often a lockstep wait looks up (stall reports, signals)
 PEER_TIMEOUT_S = 5.0                # takeover rule: the peer silent this long [s wall] and a HEARTBEAT from the newcomer
 IGNORED_LOG_FIRST = 5               # log lines for datagrams from other addresses: the first few,
@@ -250,7 +252,30 @@ class HilServer:
         return self._out_view[:n]
 
     # ---- the loop -------------------------------------------------------------------------------
+    def warm_up(self) -> float:
+        """Compile (or load from numba's cache) the frame's compiled path before any peer is waited on, so the
+        first lockstep wait does not count our own compilation as the autopilot's (a cold cache: seconds).
+        Throwaway sensors (their noise stream is the flight's), buffers overwritten by the first frame."""
+        t0 = time.perf_counter()
+        note = threading.Timer(WARM_UP_SLOW_S, self.log, args=("compiling the frame path (first run only; cached "
+                                                               "afterwards)",))
+        note.daemon = True
+        note.start()
+        try:
+            v = self.vehicle
+            Sensors(self.sensors.noise, 0).sample_into(v.state.copy(), v.acceleration_ned().copy(), self._sensor)
+            hil_codec.pack_sensor_frame(self._out, self._scratch, 0, SIM_SYSTEM_ID, mavlink.MAV_COMP_ID_SYSTEM_CONTROL,
+                                        0, self._sensor, v.state, self.sonar)
+            hil_codec.unpack_actuator_frame(self._in, 0, self._scratch, self._controls)
+        finally:
+            note.cancel()
+        took = time.perf_counter() - t0
+        if took > WARM_UP_SLOW_S:
+            self.log(f"frame path compiled in {took:.1f} s")
+        return took
+
     def run(self) -> LinkStats:
+        self.warm_up()
         self.log(f"waiting for the autopilot's heartbeat on udp {_fmt(self.sock.getsockname())}")
         while self.running and self.peer is None:
             self._receive(0.2)

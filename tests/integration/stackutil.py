@@ -349,6 +349,7 @@ def first_difference(a, b) -> str:
     return f"lengths {len(a)} vs {len(b)}" if len(a) != len(b) else "identical"
 
 
-def run(args: list[str], timeout_s: float, cwd=ROOT) -> subprocess.CompletedProcess:
+def run(args: list[str], timeout_s: float, cwd=ROOT, env: dict | None = None) -> subprocess.CompletedProcess:
+    """args run to the end (bounded), output captured; env: variables added to this process's."""
     return subprocess.run(args, cwd=cwd, capture_output=True, text=True, timeout=timeout_s,
-                          env=dict(os.environ, PYTHONUNBUFFERED="1"))
+                          env=dict(os.environ, PYTHONUNBUFFERED="1", **(env or {})))
