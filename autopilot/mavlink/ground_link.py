@@ -108,9 +108,9 @@ class GroundLink:
         """After each control step: the commander's events, the streams due at this sim time, the timers."""
         now = self.clock()
         self.watch.stepped(now)
-        if self.failsafes is not None:
-            self.failsafes.check_link(now)
         self._drain_events()
+        if self.failsafes is not None:
+            self.failsafes.check_link(now)       # its events go out next step, after the telemetry has seen them
         self.streams.step(self.stack.time_us, now)
         self.transport.flush_if_old(now)
         self._tick(now)
