@@ -4,21 +4,26 @@ One `_cmd_<name>(args) -> int` function per subcommand, registered on the subpar
 `_add_<name>(subparsers)` function; `build_parser` calls every function in `_SUBCOMMANDS`. A new
 subcommand (up, fly, upload, ...) is one more `_add_*` / `_cmd_*` pair and one entry there.
 
-Exit codes: 0 success, 2 usage error (argparse's own, or a request this build cannot serve).
+Exit codes: 0 success, 1 failure (the vehicle refused, the link failed, a child process died),
+2 usage error (argparse's own, or a command line, mission file or parameter file that does not
+pass the checks: those run before any stack starts or any message goes to the vehicle, so bad
+input never half-acts), 130 interrupted.
 """
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import time
 from pathlib import Path
 
-from spider_link.contract import (GCS_REMOTE_PORT, LOOPBACK, MAV_CMD_USER_1, MAV_CMD_USER_2, PX4_SUB_LAND,
-                                  PX4_SUB_LOITER, PX4_SUB_MISSION, PX4_SUB_TAKEOFF, ZENOH_BASE_PORT, instance_ports,
-                                  px4_mode_of, system_id)
+from spider_link.contract import (GCS_REMOTE_PORT, LOOPBACK, MAV_CMD_USER_1, MAV_CMD_USER_2, PERTURBATION_FIELDS,
+                                  PX4_SUB_LAND, PX4_SUB_LOITER, PX4_SUB_MISSION, PX4_SUB_TAKEOFF, ZENOH_BASE_PORT,
+                                  check_instance, check_scales, instance_ports, px4_mode_of, system_id)
 
 _ZENOH_DEFAULT = f"tcp/{LOOPBACK}:{ZENOH_BASE_PORT}+i"     # (help text) the router the launcher embeds for instance i
 _GCS_URL = f"udpin:{LOOPBACK}:{GCS_REMOTE_PORT}"          # where every vehicle sends its ground-station link
+CHILD_DIED_STOP_S = 0.5     # fly: when a stack child died, the other one is given this long to stop
 
 
 # ------------------------------------------------------------------------------------------ paper
@@ -86,6 +91,73 @@ def _add_stack_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--zenoh-connect", default=None, metavar="ENDPOINT",
                    help=f"join this Zenoh router (e.g. a zenohd) instead of embedding one on {_ZENOH_DEFAULT}")
     p.add_argument("--no-telemetry", action="store_true", help="no Zenoh telemetry (no router, no capture)")
+    _add_signing(p, stack=True)
+
+
+def _add_signing(p: argparse.ArgumentParser, stack: bool = False) -> None:
+    more = " The stack started here gets the same key (spider-autopilot --signing-key)." if stack else ""
+    p.add_argument("--signing-key", metavar="PASSPHRASE", default=None,
+                   help="MAVLink 2 signing: key = SHA-256 of PASSPHRASE (as MAVProxy's 'signing key'); every "
+                        "message to the vehicle is signed and only its signed messages are taken." + more)
+
+
+def _check_signing(args) -> None:
+    """ValueError unless --signing-key (if given) is a passphrase the autopilot takes (non-empty ASCII)."""
+    key = getattr(args, "signing_key", None)
+    if key is None:
+        return
+    if not key:
+        raise ValueError("--signing-key: the passphrase is empty")
+    from .vehicle_client import signing_key_of
+    try:
+        signing_key_of(key)
+    except ValueError as exc:
+        raise ValueError(f"--signing-key: {exc}") from None
+
+
+def _check_timeout(args) -> None:
+    if not (math.isfinite(args.timeout) and args.timeout > 0):
+        raise ValueError(f"--timeout {args.timeout!r}: give a number of seconds > 0")
+
+
+def parse_perturb(text: str) -> dict[str, float]:
+    """'thrust=1.3,torque=1.3' -> the four scales (1.0 where not given), as spider-sitl --perturb reads it,
+    checked against the contract (check_scales); ValueError naming what is wrong."""
+    values = {}
+    for part in filter(None, text.split(",")):
+        name, sep, value = part.partition("=")
+        if not sep or name not in PERTURBATION_FIELDS:
+            raise ValueError(f"--perturb {text!r}: {part!r} is not NAME=SCALE with NAME one of "
+                             f"{', '.join(PERTURBATION_FIELDS)}")
+        try:
+            values[name] = float(value)
+        except ValueError:
+            raise ValueError(f"--perturb {text!r}: scale {value!r} is not a number") from None
+    scales = {name: values.get(name, 1.0) for name in PERTURBATION_FIELDS}
+    try:
+        check_scales(**scales)
+    except ValueError as exc:
+        raise ValueError(f"--perturb {text!r}: {exc}") from None
+    return scales
+
+
+def _check_stack_options(args) -> None:
+    """Everything the stack options say, checked before a stack starts; ValueError naming the first problem."""
+    try:
+        check_instance(args.instance)
+    except ValueError as exc:
+        raise ValueError(f"--instance: {exc}") from None
+    if not (math.isfinite(args.speed) and args.speed >= 0):
+        raise ValueError(f"--speed {args.speed!r}: give a pace >= 0 (0 = as fast as possible)")
+    if args.perturb is not None:
+        parse_perturb(args.perturb)
+    if args.params is not None:
+        from .param_files import load_checked_params
+        try:
+            load_checked_params(args.params)
+        except OSError as exc:
+            raise ValueError(f"--params {args.params}: {exc.strerror or exc}") from None
+    _check_signing(args)
 
 
 def _stack_config(args):
@@ -93,7 +165,7 @@ def _stack_config(args):
     return StackConfig(instance=args.instance, controller=args.controller, realtime=args.realtime, speed=args.speed,
                        perturb=args.perturb, seed=args.seed, params_file=args.params, pin_cpu=not args.spin,
                        spin_us=300.0 if args.spin else 0.0, telemetry=not args.no_telemetry,
-                       zenoh_connect=args.zenoh_connect)
+                       zenoh_connect=args.zenoh_connect, signing_key=args.signing_key)
 
 
 def _add_up(sub) -> None:
@@ -106,6 +178,11 @@ def _add_up(sub) -> None:
 
 def _cmd_up(args) -> int:
     from .launcher import Stack, supervise
+    try:
+        _check_stack_options(args)
+    except ValueError as exc:
+        print(f"spider-gcs up: {exc}", file=sys.stderr)
+        return 2
     stack = Stack(_stack_config(args))
     pt = instance_ports(args.instance)
 
@@ -133,16 +210,30 @@ def _add_fly(sub) -> None:
     p.set_defaults(func=_cmd_fly)
 
 
-def _cmd_fly(args) -> int:
+def _check_fly(args):
+    """(items, disturbances) of a fly command line, every part checked; ValueError / MissionFileError."""
     from autopilot.mission_item import NAV_LAND
+    from .fly import ScheduledDisturbance
+    from .mission_files import load_mission
+    _check_stack_options(args)
+    _check_timeout(args)
+    items = load_mission(args.file)
+    if not items:
+        raise ValueError(f"{args.file}: no mission items")
+    if items[-1].command != NAV_LAND:
+        raise ValueError(f"{args.file}: the last item is command {items[-1].command}, not NAV_LAND ({NAV_LAND}): "
+                         "fly ends when the vehicle has landed and disarmed")
+    return items, [ScheduledDisturbance.parse(d) for d in args.disturb]
+
+
+def _cmd_fly(args) -> int:
     from .experiments import mission_indexes
-    from .fly import ScheduledDisturbance, fly_mission
+    from .fly import fly_mission
     from .launcher import Stack, StackError
-    from .mission_files import MissionFileError, load_mission
-    from .vehicle_client import LinkError, VehicleClient
+    from .mission_files import MissionFileError
+    from .vehicle_client import HEARTBEAT_PERIOD_S, LinkError, VehicleClient, VehicleGone
     try:
-        items = load_mission(args.file)
-        disturbances = [ScheduledDisturbance.parse(d) for d in args.disturb]
+        items, disturbances = _check_fly(args)
     except (MissionFileError, ValueError, OSError) as exc:
         print(f"spider-gcs fly: {exc}", file=sys.stderr)
         return 2
@@ -155,6 +246,8 @@ def _cmd_fly(args) -> int:
         capture = Capture(log_path, keys=f"spider/{args.instance}/**", connect=endpoint)
 
     stack = None
+    aborted: list[str] = []          # what fly did to the vehicle after a failure
+    child_died = False
     try:
         if log_path:
             log_path.parent.mkdir(parents=True, exist_ok=True)
@@ -164,22 +257,38 @@ def _cmd_fly(args) -> int:
         elif log_path and not args.no_telemetry and args.zenoh_connect:
             start_capture(args.zenoh_connect)
         url = args.connect or f"udpin:{LOOPBACK}:{instance_ports(args.instance).api}"
-        client = VehicleClient(url, tlog=str(log_path.with_suffix(".tlog")) if log_path else None)
+        # the client watches the stack: a dead SITL or autopilot ends any wait at once, named
+        client = VehicleClient(url, tlog=str(log_path.with_suffix(".tlog")) if log_path else None,
+                               signing_key=args.signing_key, heartbeat_period_s=HEARTBEAT_PERIOD_S,
+                               watch=stack.check_alive if stack is not None else None)
 
         def progress(seq, total):
             print(f"  item {seq + 1}/{total} reached", file=sys.stderr, flush=True)
         try:
             wall0 = time.monotonic()
-            log = fly_mission(client, items, disturbances, timeout_s=args.timeout, progress=progress)
+            log = fly_mission(client, items, disturbances, timeout_s=args.timeout, progress=progress,
+                              log=aborted.append)
             wall = time.monotonic() - wall0
         finally:
             client.close()
     except (StackError, LinkError, OSError) as exc:
-        print(f"spider-gcs fly: {exc}", file=sys.stderr)
+        child_died = isinstance(exc, (StackError, VehicleGone))
+        done = f"; {aborted[-1]}" if aborted else ""
+        stopping = "; stopping the stack" if stack is not None else ""
+        print(f"spider-gcs fly: {exc}{done}{stopping}", file=sys.stderr, flush=True)
         return 1
+    except KeyboardInterrupt:
+        done = f"; {aborted[-1]}" if aborted else ""
+        print(f"spider-gcs fly: interrupted{done}", file=sys.stderr)
+        return 130
     finally:
         if stack is not None:
-            stack.stop()
+            # with one child dead the flight is lost: the other gets SIGTERM and, soon after, SIGKILL
+            # (a SITL whose autopilot died takes seconds to notice a SIGTERM)
+            if child_died:
+                stack.stop(timeout_s=CHILD_DIED_STOP_S)
+            else:
+                stack.stop()
         report = None
         if capture:
             capture.wait_idle(idle_s=0.3, timeout_s=10.0)     # what is still in flight on the bus
@@ -199,8 +308,7 @@ def _cmd_fly(args) -> int:
     print("index          horizontal      altitude")
     for k in ("ISE", "IAE", "ITAE"):
         print(f"{k:<6} {horiz[k]:>16.6g} {alt[k]:>13.6g}")
-    ends_with_land = bool(items) and items[-1].command == NAV_LAND
-    return 0 if log.completed and ends_with_land else 1
+    return 0 if log.completed else 1
 
 
 def _print_completeness(path, report: dict) -> None:
@@ -217,10 +325,21 @@ def _print_completeness(path, report: dict) -> None:
                   f"and {g['before_t_us'] / 1e6:.3f} s")
 
 
-def _with_client(args, action) -> int:
-    from .vehicle_client import LinkError, VehicleClient
+def _with_client(args, action, check=None) -> int:
+    """Check the command line (check(), the timeout, the signing key: exit 2 before any connection), then
+    connect and run action(client)."""
+    from .vehicle_client import HEARTBEAT_PERIOD_S, LinkError, VehicleClient
     try:
-        client = VehicleClient(args.connect, timeout_s=args.timeout)
+        _check_timeout(args)
+        _check_signing(args)
+        if check is not None:
+            check()
+    except (ValueError, OSError) as exc:
+        print(f"spider-gcs {args.command}: {exc}", file=sys.stderr)
+        return 2
+    try:
+        client = VehicleClient(args.connect, timeout_s=args.timeout, signing_key=args.signing_key,
+                               heartbeat_period_s=HEARTBEAT_PERIOD_S)
     except (LinkError, OSError) as exc:
         print(f"spider-gcs {args.command}: {exc}", file=sys.stderr)
         return 1
@@ -230,6 +349,9 @@ def _with_client(args, action) -> int:
     except (LinkError, ValueError, OSError) as exc:
         print(f"spider-gcs {args.command}: {exc}", file=sys.stderr)
         return 1
+    except KeyboardInterrupt:
+        print(f"spider-gcs {args.command}: interrupted", file=sys.stderr)
+        return 130
     finally:
         client.close()
 
@@ -238,7 +360,9 @@ def _add_oneshot(sub, name: str, help_: str, func, extra=None) -> None:
     p = sub.add_parser(name, help=help_, description=help_)
     p.add_argument("--connect", default=_GCS_URL,
                    help=f"pymavlink URL of the vehicle (default: listen on the ground-station port {GCS_REMOTE_PORT})")
-    p.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for the vehicle")
+    p.add_argument("--timeout", type=float, default=10.0,
+                   help="seconds to wait for the vehicle: its first heartbeat, then each answer")
+    _add_signing(p)
     if extra:
         extra(p)
     p.set_defaults(func=func)
@@ -251,14 +375,18 @@ def _cmd_upload(args) -> int:
     except (MissionFileError, OSError) as exc:
         print(f"spider-gcs upload: {exc}", file=sys.stderr)
         return 2
-    return _with_client(args, lambda c: print(f"uploaded {len(items)} items") if c.upload_mission(items) is None else 0)
+
+    def act(c):
+        c.upload_mission(items, timeout_s=args.timeout)
+        print(f"uploaded {len(items)} items" + ("" if items else " (the vehicle's mission is cleared)"))
+    return _with_client(args, act)
 
 
 def _cmd_download(args) -> int:
     from .mission_files import save_mission
 
     def act(c):
-        items = c.download_mission()
+        items = c.download_mission(timeout_s=args.timeout)
         save_mission(args.file, items)
         print(f"downloaded {len(items)} items to {args.file}")
     return _with_client(args, act)
@@ -267,7 +395,8 @@ def _cmd_download(args) -> int:
 def _simple(command_id, *params):
     def run(args) -> int:
         p = [getattr(args, name) if isinstance(name, str) else name for name in params]
-        return _with_client(args, lambda c: print(f"{args.command}: accepted") if c.command(command_id, *p) is not None else 0)
+        return _with_client(args, lambda c: print(f"{args.command}: accepted")
+                            if c.command(command_id, *p, timeout_s=args.timeout) is not None else 0)
     return run
 
 
@@ -293,12 +422,24 @@ def _cmd_status(args) -> int:
 
 
 def _add_param(sub) -> None:
-    p = sub.add_parser("param", help="parameter protocol: get, set, save, load")
+    p = sub.add_parser("param", help="parameter protocol: get, set, save, load",
+                       description="get NAME, set NAME VALUE (the vehicle checks the value: refused = exit 1, old "
+                                   "value kept), save FILE, load FILE (every line checked against the parameter "
+                                   "table first; applied all or nothing: a set that fails puts back the ones "
+                                   "before it)")
     p.add_argument("action", choices=("get", "set", "save", "load"))
     p.add_argument("args", nargs="*", help="get NAME | set NAME VALUE | save FILE | load FILE")
     p.add_argument("--connect", default=_GCS_URL)
-    p.add_argument("--timeout", type=float, default=10.0)
+    p.add_argument("--timeout", type=float, default=10.0,
+                   help="seconds to wait for the vehicle: its first heartbeat, then each answer")
+    _add_signing(p)
     p.set_defaults(func=_cmd_param)
+
+
+def _known_param(name: str) -> None:
+    from autopilot.params import SPEC_BY_NAME
+    if name not in SPEC_BY_NAME:
+        raise ValueError(f"unknown parameter {name!r}")
 
 
 def _cmd_param(args) -> int:
@@ -306,32 +447,55 @@ def _cmd_param(args) -> int:
     if len(args.args) != want:
         print(f"spider-gcs param {args.action}: expected {want} argument(s)", file=sys.stderr)
         return 2
-
+    args.command = f"param {args.action}"
     loaded: dict[str, float] = {}
-    if args.action == "load":                 # read (and reject) the file before connecting
-        from autopilot.param_file import load_param_file
-        try:
-            loaded = load_param_file(args.args[0])
-        except (OSError, ValueError) as exc:
-            print(f"spider-gcs param load: {exc}", file=sys.stderr)
-            return 2
+    value = None
+
+    def check():                          # before connecting: nothing is sent unless all of it is good
+        nonlocal loaded, value
+        if args.action == "load":
+            from .param_files import load_checked_params
+            loaded = load_checked_params(args.args[0])
+        elif args.action in ("get", "set"):
+            _known_param(args.args[0])
+        if args.action == "set":
+            try:
+                value = float(args.args[1])
+            except ValueError:
+                raise ValueError(f"{args.args[0]}: {args.args[1]!r} is not a number") from None
 
     def act(c):
+        from .vehicle_client import LinkError
         if args.action == "get":
-            print(f"{args.args[0]} {c.param_get(args.args[0]):.9g}")
+            print(f"{args.args[0]} {c.param_get(args.args[0], timeout_s=args.timeout):.9g}")
         elif args.action == "set":
-            print(f"{args.args[0]} {c.param_set(args.args[0], float(args.args[1])):.9g}")
+            print(f"{args.args[0]} {c.param_set(args.args[0], value, timeout_s=args.timeout):.9g}")
         elif args.action == "save":
-            values = c.param_list()
+            values = c.param_list(timeout_s=args.timeout)
             with open(args.args[0], "w") as f:
                 for name in sorted(values):
                     f.write(f"{name:<16} {values[name]:.9g}\n")
             print(f"saved {len(values)} parameters to {args.args[0]}")
         else:
-            for name, value in loaded.items():
-                c.param_set(name, value)
+            t = args.timeout
+            old = {name: c.param_get(name, timeout_s=t) for name in loaded}      # to put back if a set fails
+            done = []
+            try:
+                for name, v in loaded.items():
+                    c.param_set(name, v, timeout_s=t)
+                    done.append(name)
+            except LinkError as exc:
+                failed = []
+                for name in reversed(done):
+                    try:
+                        c.param_set(name, old[name], timeout_s=t)
+                    except LinkError:
+                        failed.append(name)
+                kept = f"; NOT restored: {', '.join(failed)}" if failed else ""
+                raise LinkError(f"{exc}; the {len(done) - len(failed)} parameters set before it were restored{kept}") \
+                    from None
             print(f"loaded {len(loaded)} parameters from {args.args[0]}")
-    return _with_client(args, act)
+    return _with_client(args, act, check)
 
 
 def _add_vehicle_commands(sub) -> None:
@@ -351,6 +515,82 @@ def _add_vehicle_commands(sub) -> None:
                  _simple(MAV_CMD_USER_2, "mass", "inertia", "thrust", "torque"),
                  lambda p: [p.add_argument(f"--{n}", type=float, default=1.0) for n in ("mass", "inertia", "thrust", "torque")])
     _add_oneshot(sub, "status", "print the vehicle's state and position", _cmd_status)
+
+
+# ------------------------------------------------------------------------------------------ impair
+
+def _add_impair(sub) -> None:
+    p = sub.add_parser(
+        "impair", help="a lossy UDP relay between MAVLink clients and a vehicle (seeded loss, dup, reorder, delay)",
+        description="Relay the API link of instance i through seeded loss, duplication, reordering and delay, each "
+                    "way. The relay takes the vehicle's API client port (14540+i, where spider-autopilot sends; or "
+                    "the PORT of spider-autopilot --api-remote PORT, given as --from-vehicle) and talks to its API "
+                    "link (14580+i). Clients connect to the relay as to a vehicle: 'udpin:127.0.0.1:C' with "
+                    "--client C, or 'udpout:127.0.0.1:L' with --listen L. Runs until Ctrl-C (or --duration), then "
+                    "prints what it did to the traffic.")
+    p.add_argument("--instance", "-i", type=int, default=0, help="the vehicle's instance (its ports)")
+    p.add_argument("--vehicle", type=int, default=None, metavar="PORT", help="the vehicle's API link (default 14580+i)")
+    p.add_argument("--from-vehicle", type=int, default=None, metavar="PORT",
+                   help="bind this port for the vehicle's traffic: where it sends (default 14540+i)")
+    p.add_argument("--client", type=int, default=None, metavar="PORT",
+                   help="send the vehicle's traffic to 127.0.0.1:PORT (a client with udpin:127.0.0.1:PORT)")
+    p.add_argument("--listen", type=int, default=0, metavar="PORT",
+                   help="the clients' side of the relay binds PORT (clients with udpout:127.0.0.1:PORT); "
+                        "default: a free port, printed")
+    p.add_argument("--loss", type=float, default=0.0, metavar="P", help="probability a datagram is lost (each way)")
+    p.add_argument("--dup", type=float, default=0.0, metavar="P", help="probability a datagram arrives twice")
+    p.add_argument("--reorder", type=float, default=0.0, metavar="P",
+                   help="probability a datagram is held back --reorder-ms (later ones overtake it)")
+    p.add_argument("--delay-ms", type=float, default=0.0, metavar="MS", help="delay of every datagram")
+    p.add_argument("--reorder-ms", type=float, default=20.0, metavar="MS", help="extra delay of a reordered datagram")
+    p.add_argument("--drop-message", action="append", default=[], metavar="NAME",
+                   help="remove every frame of this MAVLink message (e.g. MISSION_ACK), both ways; repeatable")
+    p.add_argument("--seed", type=int, default=0, help="random seed (each direction draws from its own generator)")
+    p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
+    p.set_defaults(func=_cmd_impair)
+
+
+def _cmd_impair(args) -> int:
+    import signal
+    import threading
+    from .impair import Impairment, Relay, message_ids
+    try:
+        check_instance(args.instance)
+        for name in ("vehicle", "from_vehicle", "client", "listen"):
+            port = getattr(args, name)
+            if port is not None and not (0 if name == "listen" else 1) <= port <= 65535:
+                raise ValueError(f"--{name.replace('_', '-')} {port}: not a UDP port")
+        if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
+            raise ValueError(f"--duration {args.duration!r}: give seconds > 0")
+        imp = Impairment(loss=args.loss, dup=args.dup, reorder=args.reorder, delay_ms=args.delay_ms,
+                         reorder_ms=args.reorder_ms, drop_messages=message_ids(args.drop_message))
+    except ValueError as exc:
+        print(f"spider-gcs impair: {exc}", file=sys.stderr)
+        return 2
+    pt = instance_ports(args.instance)
+    vehicle = (LOOPBACK, args.vehicle or pt.api_local)
+    from_vehicle = args.from_vehicle or pt.api
+    try:
+        relay = Relay(vehicle, from_vehicle, client_port=args.client, client_side_port=args.listen,
+                      impairment=imp, seed=args.seed)
+    except OSError as exc:
+        print(f"spider-gcs impair: cannot bind udp {LOOPBACK}:{from_vehicle} or {args.listen}: {exc}", file=sys.stderr)
+        return 1
+    stop = threading.Event()
+    old = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        listen = relay.client_side_addr[1]
+        clients = f"udpout:{LOOPBACK}:{listen}" + (f" or udpin:{LOOPBACK}:{args.client}" if args.client else "")
+        print(f"relay ready: vehicle udp {vehicle[0]}:{vehicle[1]} (heard on {from_vehicle}); clients connect with "
+              f"{clients}; loss {imp.loss:g}, dup {imp.dup:g}, reorder {imp.reorder:g} (+{imp.reorder_ms:g} ms), "
+              f"delay {imp.delay_ms:g} ms each way, seed {args.seed}", flush=True)
+        relay.run_until(stop, args.duration)
+    finally:
+        for sig, h in old.items():
+            signal.signal(sig, h)
+        relay.close()
+    print(relay.report(), flush=True)
+    return 0
 
 
 # ------------------------------------------------------------------------------------- telemetry
@@ -499,8 +739,8 @@ def _cmd_watch(args) -> int:
 
 # ------------------------------------------------------------------------------------------- main
 
-_SUBCOMMANDS = (_add_paper, _add_up, _add_fly, _add_vehicle_commands, _add_param, _add_capture, _add_log,
-                _add_replay, _add_report, _add_watch)
+_SUBCOMMANDS = (_add_paper, _add_up, _add_fly, _add_vehicle_commands, _add_param, _add_impair, _add_capture,
+                _add_log, _add_replay, _add_report, _add_watch)
 
 
 def build_parser() -> argparse.ArgumentParser:

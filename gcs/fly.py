@@ -1,5 +1,10 @@
 """The mission script: upload, arm, start, disturb on schedule, follow progress, land, evaluate.
 
+A failure once the vehicle may be armed (a command refused mid-mission, a lost link, the timeout,
+Ctrl-C) lands and disarms it before the error goes on (`abort_flight`: LAND, wait for the landing,
+then disarm, with force if it has not landed in time; every step bounded), unless the vehicle
+itself is gone (VehicleGone: a dead SITL or autopilot, named by the watch of the client).
+
 Times are sim time from the vehicle's streams (time_boot_ms). t = 0 is the first control step
 flown in MISSION mode: the first LOCAL_POSITION_NED after the HEARTBEAT that first shows the
 MISSION custom mode (the autopilot sends that heartbeat in the same step, before the streams).
@@ -13,10 +18,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from autopilot.mission_item import MissionItem
-from spider_link.contract import MAV_CMD_USER_1, PX4_MODE_MISSION
+from spider_link.contract import MAV_CMD_USER_1, PX4_MODE_MISSION, PX4_SUB_READY, check_force, px4_mode_of
 
 from .experiments import Samples
-from .vehicle_client import LinkError, VehicleClient, mavlink
+from .vehicle_client import LinkError, VehicleClient, VehicleGone, mavlink
+
+ARM_MAGIC_FORCE = 21196          # COMPONENT_ARM_DISARM param2: disarm even in flight
+ABORT_LAND_WAIT_S = 30.0         # after a failure: wait this long (wall) for LAND to end in a disarm ...
+ABORT_COMMAND_TIMEOUT_S = 5.0    # ... each of LAND and the disarm given this long for its ACK
 
 
 @dataclass(frozen=True)
@@ -27,7 +36,9 @@ class ScheduledDisturbance:
 
     @classmethod
     def parse(cls, text: str) -> "ScheduledDisturbance":
-        """'AT,FX,FY,FZ,DUR' (s after mission start, N NED, s)."""
+        """'AT,FX,FY,FZ,DUR' (s after mission start, N NED, s), checked against the contract's limits
+        (spider_link.contract.check_force) so a disturbance the vehicle would DENY is refused here,
+        before anything flies."""
         parts = text.split(",")
         if len(parts) != 5:
             raise ValueError(f"--disturb {text!r}: expected AT,FX,FY,FZ,DUR")
@@ -37,6 +48,10 @@ class ScheduledDisturbance:
             raise ValueError(f"--disturb {text!r}: every field must be a number") from None
         if not all(np.isfinite([at, fx, fy, fz, dur])) or at < 0 or dur < 0:
             raise ValueError(f"--disturb {text!r}: times must be finite and >= 0")
+        try:
+            check_force(fx, fy, fz, dur)
+        except ValueError as exc:
+            raise ValueError(f"--disturb {text!r}: {exc}") from None
         return cls(at, (fx, fy, fz), dur)
 
 
@@ -65,23 +80,27 @@ class FlightLog:
 
 
 def fly_mission(client: VehicleClient, items: list[MissionItem], disturbances=(), stream_interval_us: int = 5000,
-                timeout_s: float = 600.0, progress=None, world_commands=()) -> FlightLog:
+                timeout_s: float = 600.0, progress=None, world_commands=(), log=None,
+                abort_on_failure: bool = True) -> FlightLog:
     """Fly `items` on a connected, disarmed vehicle; returns the log (completed = landed, disarmed, all reached).
 
     world_commands: (command, params) sent before arming (e.g. USER_2 perturbation).
+    log(text): told what happens after a failure (default: nothing). With abort_on_failure, any
+    failure once arming was asked for lands and disarms the vehicle (abort_flight) before it is
+    raised again; not when the vehicle is gone (VehicleGone).
     """
-    log = FlightLog()
+    flight = FlightLog()
     state = {"mission_seen": False, "armed_seen": False}
 
     def on_msg(msg):
         kind = msg.get_type()
         if kind == "LOCAL_POSITION_NED":
-            log.t_ms.append(msg.time_boot_ms)
-            log.pos.append((msg.x, msg.y, msg.z))
-            if state["mission_seen"] and log.t0_ms is None:
-                log.t0_ms = msg.time_boot_ms
+            flight.t_ms.append(msg.time_boot_ms)
+            flight.pos.append((msg.x, msg.y, msg.z))
+            if state["mission_seen"] and flight.t0_ms is None:
+                flight.t0_ms = msg.time_boot_ms
         elif kind == "POSITION_TARGET_LOCAL_NED":
-            log.ref[msg.time_boot_ms] = (msg.x, msg.y, msg.z)
+            flight.ref[msg.time_boot_ms] = (msg.x, msg.y, msg.z)
         elif kind == "HEARTBEAT" and msg.get_srcComponent() == mavlink.MAV_COMP_ID_AUTOPILOT1:
             armed = bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
             if armed and msg.custom_mode == PX4_MODE_MISSION:
@@ -89,33 +108,104 @@ def fly_mission(client: VehicleClient, items: list[MissionItem], disturbances=()
             state["armed_seen"] |= armed
             state["armed"] = armed
         elif kind == "MISSION_ITEM_REACHED":
-            if not log.reached or log.reached[-1] != msg.seq:
-                log.reached.append(msg.seq)
+            if not flight.reached or flight.reached[-1] != msg.seq:
+                flight.reached.append(msg.seq)
                 if progress:
                     progress(msg.seq, len(items))
 
     client.handlers.append(on_msg)
+    arming = False
     try:
         for msg_id in (mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED):
             client.set_message_interval(msg_id, stream_interval_us)
         client.upload_mission(items)
         for command, params in world_commands:
             client.command(command, *params)
+        arming = True                       # from here on the vehicle may be armed, even if an ACK is lost
         client.arm()
         client.command(mavlink.MAV_CMD_MISSION_START, 0, len(items) - 1)
         pending = sorted(disturbances, key=lambda d: d.at_s)
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             client.pump(0.05)
-            if pending and log.t0_ms is not None and log.t_ms and (log.t_ms[-1] - log.t0_ms) * 1e-3 >= pending[0].at_s:
+            if pending and flight.t0_ms is not None and flight.t_ms and \
+                    (flight.t_ms[-1] - flight.t0_ms) * 1e-3 >= pending[0].at_s:
                 d = pending.pop(0)
                 client.command(MAV_CMD_USER_1, *d.force_n, d.duration_s)
-                log.acks.append(f"USER_1 {d.force_n} N for {d.duration_s} s at t={d.at_s} s: accepted")
-            if state["armed_seen"] and not state.get("armed", True) and log.reached:
+                flight.acks.append(f"USER_1 {d.force_n} N for {d.duration_s} s at t={d.at_s} s: accepted")
+            if state["armed_seen"] and not state.get("armed", True) and flight.reached:
                 break
         else:
-            raise LinkError(f"mission not finished after {timeout_s:g} s (reached {log.reached})")
-        log.completed = log.reached == list(range(len(items)))
-        return log
+            raise LinkError(f"mission not finished after {timeout_s:g} s (reached {flight.reached})")
+        flight.completed = flight.reached == list(range(len(items)))
+        return flight
+    except (Exception, KeyboardInterrupt) as exc:
+        if abort_on_failure and arming and not isinstance(exc, VehicleGone):
+            try:
+                what = abort_flight(client)
+            except VehicleGone:
+                raise
+            except (Exception, KeyboardInterrupt) as abort_exc:     # the first failure is the one to report
+                what = f"landing and disarming failed: {type(abort_exc).__name__}: {abort_exc}"
+            if log:
+                log(what)
+        raise
     finally:
         client.handlers.remove(on_msg)
+
+
+def _vehicle_heartbeat(msg) -> bool:
+    return msg.get_type() == "HEARTBEAT" and msg.get_srcComponent() == mavlink.MAV_COMP_ID_AUTOPILOT1
+
+
+def _armed(client: VehicleClient) -> bool:
+    hb = client.heartbeat
+    return hb is not None and bool(hb.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+
+
+def _on_the_ground(client: VehicleClient) -> bool:
+    """Armed at idle on the ground: PX4's AUTO/READY while armed (where a landing ends)."""
+    hb = client.heartbeat
+    return hb is not None and px4_mode_of(hb.custom_mode)[1] == PX4_SUB_READY
+
+
+def abort_flight(client: VehicleClient, land_wait_s: float = ABORT_LAND_WAIT_S) -> str:
+    """Land and disarm the vehicle after a failure, bounded (~land_wait_s + 2 x ABORT_COMMAND_TIMEOUT_S);
+    returns what it did, in one line. Never raises but VehicleGone and KeyboardInterrupt.
+
+    LAND, then wait for the vehicle to disarm (it does COM_DISARM_LND after touchdown) or to stand
+    armed on the ground; then COMPONENT_ARM_DISARM 0, with the force code if it is still in the air
+    after land_wait_s (it then falls: the lesser harm than a vehicle left flying unattended)."""
+    try:                                  # a fresh HEARTBEAT (1 Hz sim) says whether it is armed
+        client.wait_for(_vehicle_heartbeat, 2.0, "a heartbeat")
+        if not _armed(client):
+            return "the vehicle is disarmed"
+    except VehicleGone:
+        raise
+    except LinkError:
+        pass                              # no heartbeat: try anyway
+    steps = []
+    try:
+        client.command(mavlink.MAV_CMD_NAV_LAND, timeout_s=ABORT_COMMAND_TIMEOUT_S)
+        steps.append("LAND accepted")
+    except VehicleGone:
+        raise
+    except LinkError as exc:
+        steps.append(f"LAND failed ({exc})")
+    deadline = time.monotonic() + land_wait_s
+    while time.monotonic() < deadline and _armed(client) and not _on_the_ground(client):
+        client.pump(0.05)
+    if not _armed(client):
+        return f"{'; '.join(steps)}; landed and disarmed"
+    landed = _on_the_ground(client)
+    try:
+        client.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 0 if landed else ARM_MAGIC_FORCE,
+                       timeout_s=ABORT_COMMAND_TIMEOUT_S)
+        client.wait_for(lambda m: _vehicle_heartbeat(m) and not m.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED,
+                        ABORT_COMMAND_TIMEOUT_S, "a disarmed heartbeat")
+        steps.append("landed and disarmed" if landed else f"not landed after {land_wait_s:g} s: force-disarmed")
+    except VehicleGone:
+        raise
+    except LinkError as exc:
+        steps.append(f"disarm failed ({exc}): the vehicle may still be armed")
+    return "; ".join(steps)

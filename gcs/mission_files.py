@@ -27,6 +27,7 @@ import json
 import math
 import os
 import re
+import reprlib
 from pathlib import Path
 from typing import Iterable
 
@@ -77,7 +78,10 @@ def load_mission(path: str | os.PathLike) -> list[MissionItem]:
         raise MissionFileError(path, f"not UTF-8 text ({e.reason} at byte {e.start})") from None
     except OSError as e:
         raise MissionFileError(path, f"cannot read: {e.strerror or e}") from None
-    return parse(text, str(path))
+    try:
+        return parse(text, str(path))
+    except RecursionError:      # whatever in the file is nested too deep to look at
+        raise MissionFileError(path, "nested too deeply for a mission file") from None
 
 
 def save_mission(path: str | os.PathLike, items: Iterable[MissionItem]) -> None:
@@ -204,6 +208,8 @@ def _parse_plan(text: str, path: str) -> list[MissionItem]:
         doc = json.loads(text)
     except json.JSONDecodeError as e:
         raise MissionFileError(path, f"invalid JSON: {e.msg} (column {e.colno})", line=e.lineno, field="json") from None
+    except RecursionError:      # arrays or objects nested thousands deep: no plan looks like that
+        raise MissionFileError(path, "invalid JSON: nested too deeply for a plan", field="json") from None
 
     def top(field, message):
         return MissionFileError(path, message, field=field)
@@ -211,14 +217,14 @@ def _parse_plan(text: str, path: str) -> list[MissionItem]:
     if not isinstance(doc, dict):
         raise top("fileType", "top level is not a JSON object")
     if doc.get("fileType") != "Plan":
-        raise top("fileType", f"expected \"Plan\", got {doc.get('fileType')!r}")
+        raise top("fileType", f"expected \"Plan\", got {_short(doc.get('fileType'))}")
     if doc.get("version") != 1:
-        raise top("version", f"expected 1, got {doc.get('version')!r}")
+        raise top("version", f"expected 1, got {_short(doc.get('version'))}")
     mission = doc.get("mission")
     if not isinstance(mission, dict):
         raise top("mission", "missing or not an object")
     if mission.get("version", 2) != 2:
-        raise top("mission.version", f"expected 2, got {mission.get('version')!r}")
+        raise top("mission.version", f"expected 2, got {_short(mission.get('version'))}")
     raw_items = mission.get("items")
     if not isinstance(raw_items, list):
         raise top("mission.items", "missing or not a list")
@@ -240,17 +246,17 @@ def _parse_plan_item(raw, index: int, path: str) -> MissionItem:
     if not isinstance(raw, dict):
         raise fail(None, "item is not a JSON object")
     if raw.get("type") != "SimpleItem":
-        raise fail("type", f"{raw.get('type')!r}: only \"SimpleItem\" is supported (no survey/complex items)")
+        raise fail("type", f"{_short(raw.get('type'))}: only \"SimpleItem\" is supported (no survey/complex items)")
     for key in ("command", "frame"):
         if not _is_int(raw.get(key)):
-            raise fail(key, f"{raw.get(key)!r} is not an integer")
+            raise fail(key, f"{_short(raw.get(key))} is not an integer")
     if "doJumpId" in raw and not _is_int(raw["doJumpId"]):
-        raise fail("doJumpId", f"{raw['doJumpId']!r} is not an integer")
+        raise fail("doJumpId", f"{_short(raw['doJumpId'])} is not an integer")
     if not isinstance(raw.get("autoContinue"), bool):
-        raise fail("autoContinue", f"{raw.get('autoContinue')!r} is not true or false")
+        raise fail("autoContinue", f"{_short(raw.get('autoContinue'))} is not true or false")
     params = raw.get("params")
     if not isinstance(params, list) or len(params) != 7:
-        raise fail("params", f"expected a list of 7 values (param1..4, x, y, z), got {params!r}")
+        raise fail("params", f"expected a list of 7 values (param1..4, x, y, z), got {_short(params)}")
     values = {}
     for k, (name, v) in enumerate(zip(PLAN_PARAM_FIELDS, params)):
         if v is None:
@@ -258,7 +264,7 @@ def _parse_plan_item(raw, index: int, path: str) -> MissionItem:
         elif isinstance(v, (int, float)) and not isinstance(v, bool):
             values[name] = float(v)
         else:
-            raise fail(f"params[{k}]", f"{v!r} is not a number or null")
+            raise fail(f"params[{k}]", f"{_short(v)} is not a number or null")
 
     item = MissionItem(seq=index, frame=raw["frame"], command=raw["command"], current=0,
                        autocontinue=int(raw["autoContinue"]), **values)
@@ -269,6 +275,11 @@ def _parse_plan_item(raw, index: int, path: str) -> MissionItem:
             raise fail(f"params[{PLAN_PARAM_FIELDS.index(e.field)}]", f"{e.field} = {e.message}", e.reason) from None
         raise fail(e.field, e.message, e.reason) from None
     return item
+
+
+def _short(v) -> str:
+    """repr of a value from a file, bounded in length and depth (a file may hold anything)."""
+    return reprlib.repr(v)
 
 
 def _is_int(v) -> bool:

@@ -57,14 +57,17 @@ def quiet_api(client: VehicleClient) -> VehicleClient:
     return client
 
 
+MODULES = "link,param,wp,mode,arm,cmdlong"
+
+
 class MavProxy:
     """mavproxy.py on a stdin pipe, its output lines in a queue."""
 
-    def __init__(self, master: str, cwd: Path):
+    def __init__(self, master: str, cwd: Path, modules: str = MODULES):
         env = dict(os.environ, PYTHONUNBUFFERED="1")      # otherwise its stdout is block-buffered in a pipe
         self.p = subprocess.Popen(
             [sys.executable, str(MAVPROXY), f"--master={master}", "--no-state",
-             "--default-modules=link,param,wp,mode,arm,cmdlong"],
+             f"--default-modules={modules}"],
             stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1,
             env=env, cwd=cwd)
         self.lines: list[str] = []
@@ -240,3 +243,51 @@ def test_parameter_set_by_mavproxy_is_seen_by_an_api_client(instance, make_stack
         reader.join(2.0)
         mp.close()
         api.close()
+
+
+def test_mavproxy_with_the_passphrase_flies_the_square_on_a_signing_vehicle(instance, make_stack, tmp_path):
+    """Issue 10: a vehicle started with --signing-key PASSPHRASE; MAVProxy's `signing key PASSPHRASE` (its
+    signing module, key = SHA-256 of the passphrase) signs everything it sends from then on: it fetches the
+    parameters (its first, unsigned requests were refused), loads the square, arms, starts the mission
+    and the square completes; the API client watching it signs with the same passphrase."""
+    passphrase = "spider-signing-test"        # one word: MAVProxy takes the first argument as the passphrase
+    port = free_udp_port()
+    # paced at 10x: MAVProxy checks every signature in Python, and at the unpaced lockstep's sim-rate
+    # streams it falls seconds behind (it then takes as long, and varies more)
+    make_stack(instance, pin_cpu=True, speed=10.0, autopilot_args=["--gcs-remote", str(port), "--signing-key",
+                                                                   passphrase, "--signing-state",
+                                                                   str(tmp_path / "signing-ts")], **quiet())
+    square = load_mission(SQUARE)
+    watch_client = quiet_api(VehicleClient(f"udpin:127.0.0.1:{ports(instance)['api']}", timeout_s=10.0,
+                                           signing_key=passphrase))
+    watcher = Watcher(watch_client)
+    mp = MavProxy(f"udpin:127.0.0.1:{port}", tmp_path, modules=MODULES + ",signing")
+    try:
+        mp.expect("Detected vehicle", 30.0)                # the link is up (MAVLink 2): the key can be set
+        mp.send(f"signing key {passphrase}")
+        mp.expect("Setup signing key")
+        watcher.start()
+        mp.send("param fetch")
+        mp.expect(f"Received {len(PARAM_SPECS)} parameters", 60.0)
+        mp.send("set wp_use_mission_int 0")
+        mp.send(f"wp load {SQUARE}")
+        mp.expect(f"Loaded {len(square)} waypoints")
+        mp.expect("Got MISSION_ACK: TYPE_MISSION: ACCEPTED")
+        mp.send("arm throttle")
+        mp.expect("Got COMMAND_ACK: COMPONENT_ARM_DISARM: ACCEPTED")
+        mp.send("long DO_SET_MODE 1 4 4")
+        mp.expect("Got COMMAND_ACK: DO_SET_MODE: ACCEPTED")
+        mp.expect("mission complete", 120.0)
+        end = time.monotonic() + 30.0
+        while time.monotonic() < end and not watcher.done(len(square)):
+            time.sleep(0.05)
+    finally:
+        watcher.stop.set()
+        if watcher.is_alive():
+            watcher.join(2.0)
+        mp.close()
+        watch_client.close()
+    assert watch_client.vehicle_signs is True
+    assert watcher.reached == list(range(len(square))), watcher.reached
+    assert watcher.done(len(square)), "not landed and disarmed"
+    assert 0.9 < watcher.max_alt < 1.2, watcher.max_alt

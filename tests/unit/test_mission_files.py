@@ -216,6 +216,24 @@ def test_bad_json(tmp_path):
     assert_error(e, path, "json", line=3)
 
 
+@pytest.mark.parametrize("where", ["document", "item params", "item command"])
+def test_deeply_nested_plan_is_a_clear_error_not_a_recursion_error(tmp_path, where):
+    """Issue 10: a deeply nested .plan gave a RecursionError traceback (upload and fly). Nested past what
+    the JSON parser takes, or just short of it inside an item (where an error message would print it)."""
+    deep = "[" * 100_000 + "]" * 100_000
+    if where == "document":
+        text = '{"fileType": "Plan", "mission": ' + deep + "}"
+    else:
+        nested = "[" * 900 + "]" * 900
+        doc = json.loads(plan_text(tmp_path, lambda d: None))
+        key = "params" if where == "item params" else "command"
+        text = json.dumps(doc).replace(f'"{key}": ', f'"{key}": {nested}, "x_{key}": ', 1)
+    path = write(tmp_path, "deep.plan", text)
+    with pytest.raises(MissionFileError) as e:
+        load_mission(path)
+    assert "deep.plan" in str(e.value) and len(str(e.value)) < 300, str(e.value)[:500]
+
+
 # ------------------------------------------------------------------ files and suffixes
 
 def test_unknown_suffix(tmp_path):
