@@ -206,6 +206,7 @@ class MissionProtocol:
             self._ack(reply, mavlink.MAV_MISSION_DENIED, msg.mission_type)
             return
         self.upload = None                               # a new count from the uploader restarts its upload
+        self.finished = None                             # (its last item must not get the last upload's ACK)
         if msg.mission_type != mavlink.MAV_MISSION_TYPE_MISSION:
             self._warn(f"mission type {msg.mission_type} unsupported (no geofence, no rally points)")
             self._ack(reply, mavlink.MAV_MISSION_UNSUPPORTED, msg.mission_type)
