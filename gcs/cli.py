@@ -77,11 +77,15 @@ def _cmd_paper(args: argparse.Namespace) -> int:
 
 # ----------------------------------------------------------------------------- stack and vehicle
 
-def _add_stack_options(p: argparse.ArgumentParser) -> None:
+def _add_stack_options(p: argparse.ArgumentParser, speed: float = 0.0) -> None:
+    """speed: the default lockstep pace (1 for `up`, which people and ground stations watch, as PX4 and
+    ArduPilot SITL default to; 0 = as fast as possible for scripts)."""
     p.add_argument("--instance", "-i", type=int, default=0, help="instance number i (ports per DESIGN.md)")
     p.add_argument("--controller", choices=("masmc", "smc", "pid"), default="masmc")
     p.add_argument("--realtime", action="store_true", help="run the SITL in real time instead of lockstep")
-    p.add_argument("--speed", type=float, default=0.0, help="lockstep pacing S x real time (0 = as fast as possible)")
+    pace = "real time, as PX4 and ArduPilot SITL" if speed == 1.0 else "as fast as possible: a script's flight"
+    p.add_argument("--speed", type=float, default=speed,
+                   help=f"lockstep pacing S x real time (default {speed:g}: {pace}; 0 = as fast as possible)")
     p.add_argument("--perturb", default=None, help="SITL process perturbation, e.g. thrust=1.3,torque=1.3")
     p.add_argument("--seed", type=int, default=0, help="SITL sensor noise seed")
     p.add_argument("--params", default=None, help="autopilot parameter file (MAVProxy 'param save' format)")
@@ -172,7 +176,7 @@ def _add_up(sub) -> None:
     p = sub.add_parser("up", help="start a SITL and an autopilot, supervise them until Ctrl-C",
                        description="Start spider-sitl and spider-autopilot for instance i, wait until the vehicle "
                                    "is ready, then supervise: if one dies the other is stopped and the exit code is 1.")
-    _add_stack_options(p)
+    _add_stack_options(p, speed=1.0)
     p.set_defaults(func=_cmd_up)
 
 

@@ -77,6 +77,26 @@ _REQUESTS = ("MISSION_REQUEST_INT", "MISSION_REQUEST")
 _RESTART_RESULTS = frozenset({mavlink.MAV_MISSION_ERROR, mavlink.MAV_MISSION_OPERATION_CANCELLED})
 
 
+def split_frames(data: bytes) -> list[bytes]:
+    """The MAVLink frames of a datagram (a vehicle packs several in one), by their headers' lengths: v2 is
+    10 header + payload + 2 CRC (+ 13 signature when signed), v1 is 6 + payload + 2. Bytes that start no frame
+    are skipped up to the next start byte; a frame cut short at the end is kept as it is (a reader reports it)."""
+    frames, i, n = [], 0, len(data)
+    while i < n:
+        magic = data[i]
+        if magic == 0xFD and i + 3 <= n:
+            size = 12 + data[i + 1] + (13 if data[i + 2] & 0x01 else 0)
+        elif magic == 0xFE and i + 2 <= n:
+            size = 8 + data[i + 1]
+        else:
+            nxt = [k for k in (data.find(b"\xfd", i + 1), data.find(b"\xfe", i + 1)) if k >= 0]
+            i = min(nxt) if nxt else n
+            continue
+        frames.append(data[i:i + size])
+        i += size
+    return frames
+
+
 class LinkError(RuntimeError):
     pass
 
@@ -254,7 +274,9 @@ class VehicleClient:
         if not data:
             return
         if self.tlog:
-            self.tlog.write(struct.pack(">Q", int(time.time() * 1e6)) + data)
+            stamp = struct.pack(">Q", int(time.time() * 1e6))
+            for frame in split_frames(data):       # one record a frame, as MAVProxy writes them
+                self.tlog.write(stamp + frame)
         msgs, _leftover = decode_in_order(self.fast, self.conn.mav, data)   # in the order sent
         self.pending.extend(msgs)
 
