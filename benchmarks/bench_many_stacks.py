@@ -1,7 +1,7 @@
 """Many stacks side by side: N instances flying the square at once, R rounds (issue 10, "Load").
 
     python benchmarks/bench_many_stacks.py [--instances 8] [--rounds 3] [--mode cli|worker]
-                                           [--mission missions/square.waypoints] [--timeout 900]
+                                           [--mission missions/square.waypoints] [--timeout 300] [--logs DIR]
 
 First a lone flight, then R rounds of N flights started together on free instances, each its own
 process tree, as an integration-test farm runs them:
@@ -13,8 +13,9 @@ process tree, as an integration-test farm runs them:
 Prints, per flight, exit code, completion, whether the indexes equal the lone flight's, wall times
 and, for failures, the last lines of stderr; then the completion count (x/N*R), how many matched
 the lone flight exactly, wall-time figures, and any child the launcher had to SIGKILL on stop.
-Every flight has a wall-clock limit (--timeout); a process tree past it is killed. Exit code 0
-only if every flight completed with the lone flight's indexes.
+Every flight has a wall-clock limit (--timeout); a process tree past it is killed. With --logs, each
+flight's stdout and stderr are kept there (round-instance.out/.err). Exit code 0 only if every
+flight completed with the lone flight's indexes.
 """
 from __future__ import annotations
 
@@ -155,7 +156,8 @@ def main(argv=None) -> int:
     ap.add_argument("--rounds", "-r", type=int, default=3)
     ap.add_argument("--mode", choices=("cli", "worker"), default="cli")
     ap.add_argument("--mission", default=str(ROOT / "missions" / "square.waypoints"))
-    ap.add_argument("--timeout", type=float, default=900.0, help="wall-clock limit of one flight [s]")
+    ap.add_argument("--timeout", type=float, default=300.0, help="wall-clock limit of one flight [s]")
+    ap.add_argument("--logs", type=Path, default=None, help="keep every flight's stdout and stderr in this directory")
     args = ap.parse_args(argv)
     if args.instances < 1 or args.rounds < 1 or not args.timeout > 0:
         ap.error("--instances and --rounds must be >= 1, --timeout > 0")
@@ -174,6 +176,11 @@ def main(argv=None) -> int:
             t0 = time.monotonic()
             res = run_flights(args.mode, instances, mission, args.timeout, workdir)
             round_s = time.monotonic() - t0
+            if args.logs:
+                args.logs.mkdir(parents=True, exist_ok=True)
+                for r in res:
+                    for ext, key in ((".out", "stdout"), (".err", "stderr")):
+                        (args.logs / f"{rnd + 1}-i{r['instance']}{ext}").write_text(r[key])
             ok = sum(r["completed"] and r["rc"] == 0 for r in res)
             print(f"round {rnd + 1}: instances {instances}: {ok}/{len(res)} completed in {round_s:.1f} s wall")
             for r in res:

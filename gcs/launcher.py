@@ -14,6 +14,10 @@ pinning, each busy-polls for the other's answer for that long on two cores (85x 
 telemetry), but starves any other Python process on the machine (with a capture: 19x), so it is
 for benchmarks and headless runs.
 
+Readiness (`Stack.start`): STANDBY within ready_timeout_s (READY_TIMEOUT_S, 60 s) of the children
+being idle, or READY_TIMEOUT_MAX_S (300 s) in all while they are busy starting (CPU time growing:
+numba compiling a cold cache takes 17-26 s alone, and eight of them at once on 2 cores ~100 s).
+
 Stopping (`Stack.stop`) never raises: SIGTERM to each child, up to STOP_TERM_WAIT_S for them to
 exit, then SIGKILL for any still running (named in the log), up to STOP_KILL_WAIT_S more; a child
 that survives even that is named and left (it also has PR_SET_PDEATHSIG).
@@ -41,9 +45,12 @@ from spider_link.contract import LOOPBACK, MAX_INSTANCE, check_instance, instanc
 
 PR_SET_PDEATHSIG = 1
 _START_CPUS = os.sched_getaffinity(0)     # before any Stack narrows this process's threads
+_CLK_TCK = os.sysconf("SC_CLK_TCK")
 MAV_STATE_STANDBY = 3
-READY_TIMEOUT_S = 60.0        # Stack.start: how long the children get to say STANDBY (8 stacks starting on 2 cores,
-                              # each child's Zenoh connect allowed spider_bus.router.CONNECT_TIMEOUT_S)
+READY_TIMEOUT_S = 60.0        # Stack.start: how long the children may go without saying STANDBY and without using CPU
+READY_TIMEOUT_MAX_S = 300.0   # ... and the limit however busy they are (numba compiling a cold cache: 17-26 s alone,
+                              # 8 autopilots at once on 2 cores ~100 s; each Zenoh connect may take CONNECT_TIMEOUT_S)
+READY_PROGRESS_CPU_S = 0.1    # CPU time the children must use between two looks to count as busy starting
 STOP_TERM_WAIT_S = 10.0       # Stack.stop: how long the children get to exit after SIGTERM
 STOP_KILL_WAIT_S = 5.0        # and after SIGKILL
 
@@ -215,9 +222,13 @@ class Stack:
             self.on_bus(self.endpoint)
 
     def wait_ready(self, timeout_s: float) -> None:
-        """Heartbeat with MAV_STATE_STANDBY on the API port, from a listener closed right after."""
+        """Heartbeat with MAV_STATE_STANDBY on the API port, from a listener closed right after.
+
+        Gives up after timeout_s without it during which the children used no CPU to speak of (stuck),
+        or after READY_TIMEOUT_MAX_S in all: a child still busy starting (compiling) gets more time."""
         from .vehicle_client import LinkError, VehicleClient
-        deadline = time.monotonic() + timeout_s
+        t0 = last_busy = time.monotonic()
+        cpu = self._children_cpu_s()
         url = f"udpin:{LOOPBACK}:{instance_ports(self.config.instance).api}"
         while True:
             self.check_alive()
@@ -236,8 +247,26 @@ class Stack:
                     pass
                 finally:
                     client.close()
-            if time.monotonic() > deadline:
-                raise StackError(f"instance {self.config.instance} not ready after {timeout_s:g} s")
+            now, was = time.monotonic(), cpu
+            cpu = self._children_cpu_s()
+            if cpu - was >= READY_PROGRESS_CPU_S:
+                last_busy = now
+            if now - last_busy > timeout_s or now - t0 > max(READY_TIMEOUT_MAX_S, timeout_s):
+                raise StackError(f"instance {self.config.instance} not ready after {now - t0:.0f} s "
+                                 f"(its processes busy until {last_busy - t0:.0f} s; limits: {timeout_s:g} s idle, "
+                                 f"{max(READY_TIMEOUT_MAX_S, timeout_s):g} s in all)")
+
+    def _children_cpu_s(self) -> float:
+        """CPU time (user + system) the children have used so far, from /proc (0 where unreadable)."""
+        total = 0.0
+        for p in self.procs.values():
+            try:
+                with open(f"/proc/{p.pid}/stat") as f:
+                    fields = f.read().rsplit(")", 1)[1].split()
+                total += (int(fields[11]) + int(fields[12])) / _CLK_TCK
+            except (OSError, IndexError, ValueError):
+                pass
+        return total
 
     def check_alive(self) -> None:
         for name, p in self.procs.items():

@@ -175,6 +175,24 @@ def test_stop_never_raises_even_when_a_child_outlives_the_kill_wait(instance, mo
     assert wait_no_processes(instance, 5.0) == {}
 
 
+def test_a_stack_that_cannot_get_ready_fails_after_the_idle_timeout_naming_the_instance(instance):
+    """The autopilot wakes a HIL port nobody serves: both children idle, never STANDBY. (A child still
+    busy starting, e.g. compiling, would get up to READY_TIMEOUT_MAX_S.)"""
+    stack = Stack(StackConfig(instance=instance, telemetry=False, autopilot_args=["--hil-port", "9"]))
+    t = time.monotonic()
+    try:
+        stack.start(ready_timeout_s=4.0)
+        raise AssertionError("the stack said it was ready")
+    except launcher.StackError as exc:
+        took = time.monotonic() - t
+        assert f"instance {instance} not ready after" in str(exc) and "4 s idle" in str(exc), str(exc)
+    finally:
+        stack.stop()
+    assert 4.0 <= took < 4.0 + 15.0, took          # the idle limit, after a start-up that was busy for a while
+    assert all(p.poll() is not None for p in stack.procs.values())
+    assert wait_no_processes(instance, 5.0) == {}
+
+
 def test_signing_key_reaches_the_autopilot_with_a_state_file_outside_home(instance, tmp_path):
     state = tmp_path / "signing-timestamp"
     passphrase = "correct horse battery staple"
