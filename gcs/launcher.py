@@ -18,9 +18,12 @@ Readiness (`Stack.start`): STANDBY within ready_timeout_s (READY_TIMEOUT_S, 60 s
 being idle, or READY_TIMEOUT_MAX_S (300 s) in all while they are busy starting (CPU time growing:
 numba compiling a cold cache takes 17-26 s alone, and eight of them at once on 2 cores ~100 s).
 
-Stopping (`Stack.stop`) never raises: SIGTERM to each child, up to STOP_TERM_WAIT_S for them to
-exit, then SIGKILL for any still running (named in the log), up to STOP_KILL_WAIT_S more; a child
-that survives even that is named and left (it also has PR_SET_PDEATHSIG).
+Stopping (`Stack.stop`) never raises: the children are unpinned (every thread back on every core),
+then SIGTERM to each, up to STOP_TERM_WAIT_S for them to exit, then SIGKILL for any still running
+(named in the log), up to STOP_KILL_WAIT_S more; a child that survives even that is named and left
+(it also has PR_SET_PDEATHSIG). Unpinned because a child pinned to a core that other stacks' lockstep
+pairs keep busy could take over 15 s to get through its exit, even after SIGKILL (8 stacks on
+2 cores: stop up to 15 s, 0.1-0.9 s unpinned).
 
 Signing: with `StackConfig.signing_key` the autopilot gets `--signing-key` and a `--signing-state`
 file outside the user's home: `StackConfig.signing_state`, or else
@@ -281,6 +284,7 @@ class Stack:
         live = {name: p for name, p in self.procs.items() if p.poll() is None}
         try:
             for p in live.values():
+                _unpin(p.pid)
                 _signal(p, signal.SIGTERM)
             deadline = time.monotonic() + timeout_s
             for p in live.values():
@@ -314,6 +318,20 @@ class Stack:
     def __exit__(self, *exc) -> None:
         self.stop()
         self.close_bus()
+
+
+def _unpin(pid: int) -> None:
+    """Let every thread of a child run on any of the launcher's cores again, so that its exit is not
+    queued behind the other stacks' lockstep on the one core it was pinned to."""
+    try:
+        tids = os.listdir(f"/proc/{pid}/task")
+    except OSError:
+        return
+    for tid in tids:
+        try:
+            os.sched_setaffinity(int(tid), _START_CPUS)
+        except (OSError, ValueError):
+            pass
 
 
 def _signal(p: subprocess.Popen, sig: int) -> None:
